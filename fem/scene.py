@@ -1,0 +1,347 @@
+"""Scene files (TOML): everything one analysis or optimisation needs.
+
+A scene states the grid, materials, interpolation, filter, Darcy model,
+pressure conditions, supports, symmetry planes, loads, output edge and
+volume limits. Reading is strict: an unknown key, a wrong type or an
+impossible value fails with one message that names the key (for example
+``elasticity.poisson``) and says how to fix it; nothing is silently
+ignored. See ``experiments/scenes/*.toml`` for annotated examples.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fem.darcy import DarcyParameters
+from fem.elements import FORMULATIONS
+from fem.errors import FemError
+from fem.grid import Grid
+from fem.linsolve import SolverOption, parse_option
+from fem.materials import LIBRARY, Material, SimpInterpolation
+from fem.selectors import Selector, parse_selector
+
+COMPONENTS = {2: ("x", "z"), 3: ("x", "y", "z")}
+
+
+@dataclass(frozen=True)
+class PressureCondition:
+    """Prescribed pressure (MPa, gauge) on the nodes a selector picks."""
+
+    where: Selector
+    value_MPa: float
+
+
+@dataclass(frozen=True)
+class Support:
+    """Fixed displacement components on the nodes a selector picks."""
+
+    where: Selector
+    components: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class NodalLoad:
+    """A force (N) applied to each node a selector picks."""
+
+    where: Selector
+    force_N: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class OutputEdge:
+    """Nodes whose mean displacement along ``direction`` is the output ``D``."""
+
+    where: Selector
+    direction: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class SceneMaterial:
+    """A material of the cascade with its volume limit and initial value."""
+
+    material: Material
+    limit: float
+    initial: float
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A resolved, validated scene. Build it with :func:`load_scene` or :func:`scene_from_dict`."""
+
+    name: str
+    description: str
+    grid: Grid
+    formulation: str
+    thickness_mm: float
+    poisson: float
+    penalty: float
+    emin_MPa: float
+    materials: tuple[SceneMaterial, ...]
+    filter_radius_mm: float
+    darcy: DarcyParameters | None
+    pressures: tuple[PressureCondition, ...]
+    supports: tuple[Support, ...]
+    symmetry: tuple[str, ...]
+    loads: tuple[NodalLoad, ...]
+    output: OutputEdge | None
+    elastic_solver: SolverOption
+    pressure_solver: SolverOption
+    raw: dict = field(repr=False, compare=False, default_factory=dict)
+
+    @property
+    def dim(self) -> int:
+        return self.grid.dim
+
+    @property
+    def n_materials(self) -> int:
+        return len(self.materials)
+
+    @property
+    def limits(self) -> np.ndarray:
+        return np.array([m.limit for m in self.materials])
+
+    @property
+    def interpolation(self) -> SimpInterpolation:
+        return SimpInterpolation(tuple(m.material.youngs_modulus_MPa for m in self.materials),
+                                 self.emin_MPa, self.penalty)
+
+    def uniform_design(self) -> np.ndarray:
+        """The initial uniform design, shape ``(m, nel)``."""
+        return np.repeat(np.array([[m.initial] for m in self.materials]), self.grid.n_elements, axis=1)
+
+
+# --- strict reading helpers -------------------------------------------------------
+
+
+class _Table:
+    """A TOML table read strictly: every key must be consumed or it is an error."""
+
+    def __init__(self, data: Any, path: str) -> None:
+        if not isinstance(data, dict):
+            raise FemError(f"{path or 'scene'} must be a table, got {type(data).__name__}")
+        self.data = data
+        self.path = path
+        self.used: set[str] = set()
+
+    def key(self, name: str) -> str:
+        return f"{self.path}.{name}" if self.path else name
+
+    def get(self, name: str, kind: type | tuple, default: Any = ..., check=None, hint: str = "") -> Any:
+        self.used.add(name)
+        if name not in self.data:
+            if default is ...:
+                raise FemError(f"{self.key(name)} is missing{': ' + hint if hint else ''}")
+            return default
+        value = self.data[name]
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        if float in kinds and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
+            names = " or ".join(k.__name__ for k in kinds)
+            raise FemError(f"{self.key(name)} must be {names}, got {value!r}")
+        if check is not None and not check(value):
+            raise FemError(f"{self.key(name)} = {value!r} is invalid{': ' + hint if hint else ''}")
+        return value
+
+    def table(self, name: str, required: bool = False) -> _Table | None:
+        self.used.add(name)
+        if name not in self.data:
+            if required:
+                raise FemError(f"{self.key(name)} is missing: add a [{self.key(name)}] table")
+            return None
+        return _Table(self.data[name], self.key(name))
+
+    def tables(self, name: str) -> list[_Table]:
+        self.used.add(name)
+        items = self.data.get(name, [])
+        if not isinstance(items, list):
+            raise FemError(f"{self.key(name)} must be an array of tables ([[{self.key(name)}]])")
+        return [_Table(item, f"{self.key(name)}[{i}]") for i, item in enumerate(items)]
+
+    def finish(self) -> None:
+        unknown = sorted(set(self.data) - self.used)
+        if unknown:
+            where = self.path or "the scene's top level"
+            raise FemError(
+                f"unknown key(s) {unknown} in {where}; valid keys are {sorted(self.used)} (check the spelling)"
+            )
+
+
+def _floats(t: _Table, name: str, n: int | None = None, default: Any = ...) -> tuple[float, ...]:
+    value = t.get(name, (list, float), default)
+    if isinstance(value, float):
+        return (value,) * (n or 1)
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        raise FemError(f"{t.key(name)} must be a list of numbers, got {value!r}")
+    if n is not None and len(value) != n:
+        raise FemError(f"{t.key(name)} needs {n} numbers, got {len(value)}")
+    return tuple(float(v) for v in value)
+
+
+def _selector(t: _Table, grid: Grid, name: str = "where") -> Selector:
+    sel = parse_selector(t.get(name, str), t.key(name))
+    if sel.nodes(grid).size == 0:
+        raise FemError(f"{t.key(name)} = {t.data[name]!r} matches no node of the grid; check the face names "
+                       f"and that boxes lie inside the domain {grid.lengths} mm")
+    return sel
+
+
+def _solver_option(t: _Table, name: str, default: str) -> SolverOption:
+    value = t.get(name, (str, list), default)
+    parsed = parse_option(tuple(value) if isinstance(value, list) else value, t.key(name))
+    return parsed if parsed[1] else parsed[0]
+
+
+# --- the reader -------------------------------------------------------------------
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read and validate a scene file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FemError(f"scene file {path} does not exist; give the path of a .toml scene")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise FemError(f"scene file {path} is not valid TOML: {exc}") from None
+    return scene_from_dict(data)
+
+
+def scene_from_dict(data: dict) -> Scene:
+    """Validate a scene given as a dictionary (the parsed TOML)."""
+    top = _Table(data, "")
+    name = top.get("name", str, "scene")
+    description = top.get("description", str, "")
+    dim = top.get("dimension", int, check=lambda d: d in (2, 3), hint="use 2 or 3")
+
+    g = top.table("grid", required=True)
+    shape = g.get("shape", list, hint="elements per axis, e.g. [25, 25, 50]")
+    if len(shape) != dim or not all(isinstance(n, int) and n >= 1 for n in shape):
+        raise FemError(f"grid.shape must be {dim} positive integers (elements along {COMPONENTS[dim]}), got {shape}")
+    h = _floats(g, "element_size_mm", dim)
+    if any(not v > 0 for v in h):
+        raise FemError(f"grid.element_size_mm must be positive, got {list(h)}")
+    g.finish()
+    grid = Grid(tuple(shape), h)
+
+    el = top.table("elasticity", required=True)
+    formulation = el.get("formulation", str, "solid" if dim == 3 else "plane_stress",
+                         check=lambda f: f in FORMULATIONS, hint=f"choose one of {FORMULATIONS}")
+    if (dim == 3) != (formulation == "solid"):
+        raise FemError(f"elasticity.formulation = {formulation!r} does not fit dimension {dim}: use 'solid' in 3D "
+                       "and 'plane_stress' or 'plane_strain' in 2D")
+    thickness = el.get("thickness_mm", float, 1.0, check=lambda v: v > 0, hint="must be positive")
+    poisson = el.get("poisson", float, check=lambda v: -1 < v < 0.5,
+                     hint="displacement elements need -1 < nu < 0.5; elastomers: 0.45-0.49")
+    penalty = el.get("penalty", float, 3.0, check=lambda v: 1 <= v <= 10, hint="SIMP exponent, 1 to 10")
+    emin_abs = el.get("emin_MPa", float, None, check=lambda v: v > 0, hint="must be positive")
+    emin_ratio = el.get("emin_ratio", float, None, check=lambda v: 0 < v < 1,
+                        hint="a fraction of the stiffest modulus, in (0, 1)")
+    elastic_solver = _solver_option(el, "solver", "direct")
+    el.finish()
+
+    mats = []
+    for mt in top.tables("materials"):
+        mname = mt.get("name", str)
+        modulus = mt.get("youngs_modulus_MPa", float, None, check=lambda v: v > 0, hint="must be positive")
+        if modulus is None:
+            if mname not in LIBRARY:
+                raise FemError(f"{mt.key('name')} = {mname!r} is not in the library {sorted(LIBRARY)}; "
+                               "give youngs_modulus_MPa for a custom material")
+            material = LIBRARY[mname]
+        else:
+            material = Material(mname, modulus)
+        limit = mt.get("limit", float, check=lambda v: 0 < v <= 1, hint="a volume fraction in (0, 1]")
+        initial = mt.get("initial", float, limit, check=lambda v: 0 <= v <= 1, hint="must lie in [0, 1]")
+        mt.finish()
+        mats.append(SceneMaterial(material, limit, initial))
+    if not mats:
+        raise FemError("materials: add at least one [[materials]] table (name = 'A-30', limit = 0.2)")
+    stiffest = max(m.material.youngs_modulus_MPa for m in mats)
+    if emin_abs is not None and emin_ratio is not None:
+        raise FemError("elasticity: give emin_MPa or emin_ratio, not both")
+    if emin_abs is not None:
+        emin = emin_abs
+    else:
+        emin = (1e-6 if emin_ratio is None else emin_ratio) * stiffest
+
+    flt = top.table("filter")
+    radius = 1.5 * min(h)
+    if flt is not None:
+        radius = flt.get("radius_mm", float, radius, check=lambda v: v > 0, hint="must be positive")
+        flt.finish()
+
+    darcy, pressure_solver = None, "direct"
+    dt = top.table("darcy")
+    if dt is not None:
+        ds_el = dt.get("ds_elements", float, None, check=lambda v: v > 0, hint="must be positive")
+        ds_mm = dt.get("ds_mm", float, None, check=lambda v: v > 0, hint="must be positive")
+        if ds_el is not None and ds_mm is not None:
+            raise FemError("darcy: give ds_elements or ds_mm, not both")
+        ds = ds_mm if ds_mm is not None else (2.0 if ds_el is None else ds_el) * min(h)
+        darcy = DarcyParameters(
+            kv=dt.get("kv", float, 1.0), eps=dt.get("eps", float, 1e-7), decay=dt.get("decay", float, 0.1),
+            ds_mm=ds, eta=dt.get("eta", float, 0.2), beta=dt.get("beta", float, 10.0),
+        )
+        pressure_solver = _solver_option(dt, "solver", "direct")
+        dt.finish()
+
+    pressures = []
+    for pt in top.tables("pressure"):
+        pressures.append(PressureCondition(_selector(pt, grid), pt.get("value_MPa", float)))
+        pt.finish()
+    if darcy is not None and not pressures:
+        raise FemError("darcy needs at least one [[pressure]] condition (where = 'zmax', value_MPa = ...)")
+    if pressures and darcy is None:
+        raise FemError("[[pressure]] conditions need a [darcy] table (the pressure field is a Darcy solve)")
+
+    comps = COMPONENTS[dim]
+    supports = []
+    for st in top.tables("supports"):
+        where = _selector(st, grid)
+        components = st.get("components", list, list(comps))
+        if not components or any(c not in comps for c in components):
+            raise FemError(f"{st.key('components')} must list components from {comps}, got {components}")
+        st.finish()
+        supports.append(Support(where, tuple(components)))
+    symmetry = tuple(top.get("symmetry", list, []))
+    for s in symmetry:
+        if not isinstance(s, str) or len(s) != 4 or s[0] not in comps or s[1:] not in ("min", "max"):
+            raise FemError(f"symmetry entries are faces such as 'xmin', got {s!r}")
+    if not supports:
+        raise FemError("supports: the structure has no supports; add a [[supports]] table "
+                       "(where = 'zmax', components = ['x', 'y', 'z'])")
+
+    loads = []
+    for lt in top.tables("loads"):
+        where = _selector(lt, grid)
+        force = _floats(lt, "force_N", dim)
+        lt.finish()
+        loads.append(NodalLoad(where, force))
+    if not loads and not pressures:
+        raise FemError("nothing loads the structure: add [[pressure]] conditions with [darcy], or [[loads]]")
+
+    output = None
+    ot = top.table("output")
+    if ot is not None:
+        where = _selector(ot, grid)
+        direction = np.array(_floats(ot, "direction", dim))
+        if not np.linalg.norm(direction) > 0:
+            raise FemError("output.direction must be a non-zero vector")
+        ot.finish()
+        output = OutputEdge(where, tuple(direction / np.linalg.norm(direction)))
+    top.finish()
+
+    scene = Scene(
+        name=name, description=description, grid=grid, formulation=formulation, thickness_mm=thickness,
+        poisson=poisson, penalty=penalty, emin_MPa=emin, materials=tuple(mats), filter_radius_mm=radius,
+        darcy=darcy, pressures=tuple(pressures), supports=tuple(supports), symmetry=symmetry, loads=tuple(loads),
+        output=output, elastic_solver=elastic_solver, pressure_solver=pressure_solver, raw=data,
+    )
+    scene.interpolation  # noqa: B018 - validates emin against the moduli
+    return scene
