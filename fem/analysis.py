@@ -210,16 +210,23 @@ class Model:
         if x.shape != (self.m, g.n_elements):
             raise FemError(f"{field_name} has shape {x.shape}; this scene needs {(self.m, *g.shape)} "
                            f"(one field per material, grid {g.shape}) or {(self.m, g.n_elements)}")
-        if not np.all(np.isfinite(x)) or x.min() < 0 or x.max() > 1:
-            raise FemError(f"{field_name} values must be finite and lie in [0, 1]; got range "
-                           f"[{np.nanmin(x):.3g}, {np.nanmax(x):.3g}]")
+        if not np.all(np.isfinite(x)):
+            raise FemError(f"{field_name} has {int(np.sum(~np.isfinite(x)))} values that are not finite")
+        if x.min() < 0 or x.max() > 1:
+            raise FemError(f"{field_name} values must lie in [0, 1]; got range [{x.min():.3g}, {x.max():.3g}]")
         return x
 
-    def _solve(self, which: str, A, rhs: np.ndarray, x0=None) -> tuple[np.ndarray, list[SolveInfo]]:
-        """Solve ``A X = rhs`` (columns of rhs) with the model's backend or, naive, one fresh solver per column."""
+    def _solve(self, which: str, A, rhs: np.ndarray, x0=None, new_matrix: bool = True
+               ) -> tuple[np.ndarray, list[SolveInfo]]:
+        """Solve ``A X = rhs`` (columns of rhs).
+
+        The model's backend factorises (or sets up) only when ``new_matrix``;
+        the naive path builds a fresh solver for every column.
+        """
         if not self.naive:
             solver = self.elastic_solver if which == "elastic" else self.pressure_solver
-            solver.prepare(A)
+            if new_matrix:
+                solver.prepare(A)
             x, info = solver.solve(rhs, x0)
             return x, [info]
         option = self._elastic_option if which == "elastic" else self._pressure_option
@@ -299,7 +306,7 @@ class Model:
             if wanted:
                 cols = {"strain_energy": 2.0 * u, "output_displacement": w}  # -lambda_u
                 rhs_p = np.stack([(self.T_t @ cols[n])[self.free_p] for n in wanted], axis=1)
-                sol_p, info = self._solve("pressure", A, rhs_p)
+                sol_p, info = self._solve("pressure", A, rhs_p, new_matrix=False)
                 infos += info
                 for j, n in enumerate(wanted):
                     lp = np.zeros(g.n_nodes)

@@ -54,10 +54,15 @@ class NodalLoad:
 
 @dataclass(frozen=True)
 class OutputEdge:
-    """Nodes whose mean displacement along ``direction`` is the output ``D``."""
+    """Nodes whose mean displacement along ``direction`` is the output ``D``.
+
+    ``closing_sign`` says which sign of ``D`` closes the gripper: the closing
+    displacement of the cost functions is ``delta = closing_sign * D``.
+    """
 
     where: Selector
     direction: tuple[float, ...]
+    closing_sign: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -333,8 +338,9 @@ def scene_from_dict(data: dict) -> Scene:
         direction = np.array(_floats(ot, "direction", dim))
         if not np.linalg.norm(direction) > 0:
             raise FemError("output.direction must be a non-zero vector")
+        closing = ot.get("closing_sign", float, 1.0, check=lambda v: v in (-1.0, 1.0), hint="use 1 or -1")
         ot.finish()
-        output = OutputEdge(where, tuple(direction / np.linalg.norm(direction)))
+        output = OutputEdge(where, tuple(direction / np.linalg.norm(direction)), closing)
     top.finish()
 
     scene = Scene(

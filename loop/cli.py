@@ -1,0 +1,99 @@
+"""The ``gripforge`` command line.
+
+Every mistake a user can make (a scene, a design file, a path) ends in one
+line on stderr and a non-zero exit code, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from fem.errors import FemError
+
+USER_ERRORS: tuple[type[Exception], ...] = (FemError,)
+try:  # the loop package's own error type, where present
+    from loop.errors import LoopError
+
+    USER_ERRORS = (FemError, LoopError)
+except ImportError:  # pragma: no cover - loop.errors arrives with the CPPN work
+    pass
+
+
+def load_design_file(path: str | Path, n_materials: int) -> np.ndarray:
+    """Read the design variables of a ``design.npz`` (key ``x``, shape ``(m, ...)``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FemError(f"--design {path}: no such file; give a design.npz written by gripforge")
+    try:
+        with np.load(path) as data:
+            if "x" not in data:
+                raise FemError(f"--design {path}: no array 'x' inside (keys: {sorted(data.files)})")
+            x = np.array(data["x"], dtype=float)
+    except (OSError, ValueError) as exc:
+        if isinstance(exc, FemError):
+            raise
+        raise FemError(f"--design {path}: not a readable .npz file ({exc})") from None
+    if x.shape[0] != n_materials:
+        raise FemError(f"--design {path}: holds {x.shape[0]} material field(s), the scene has {n_materials}")
+    return x
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    """One analysis at the scene's initial design (or the given one)."""
+    from fem.analysis import Model
+    from fem.scene import load_scene
+
+    scene = load_scene(args.scene)
+    model = Model(scene)
+    x = scene.uniform_design() if args.design is None else load_design_file(args.design, scene.n_materials)
+    ev = model.evaluate(x, gradients=("strain_energy", "output_displacement") if args.gradients else ())
+    out = {"scene": scene.name, "n_elements": scene.grid.n_elements, "n_dofs": scene.grid.n_dofs, **ev.summary()}
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"scene {scene.name}: {scene.grid.n_elements} elements, {scene.grid.n_dofs} dofs")
+        print(f"  strain energy SE      {ev.strain_energy_mJ:.6e} mJ")
+        print(f"  output displacement D {ev.output_displacement_mm:.6e} mm")
+        print(f"  energy loss EL        {ev.energy_loss:.6e}")
+        print("  volume fractions      " + ", ".join(f"{v:.4f}" for v in ev.volume_fractions))
+        for s in ev.solves:
+            print(f"  solve {s['method']}: residual {s['relative_residual']:.1e}, "
+                  f"setup {s['setup_seconds']:.2f} s, solve {s['seconds']:.2f} s")
+        print(f"  {'converged' if ev.converged else 'NOT converged: ' + ev.reason} in {ev.seconds:.2f} s")
+    return 0 if ev.converged else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gripforge", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("analyze", help="one Darcy + elastic analysis of a scene")
+    p.add_argument("scene", help="scene file (TOML)")
+    p.add_argument("--design", help="design.npz with the variables 'x' (default: the scene's uniform design)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--gradients", action="store_true", help="also compute the adjoint gradients of SE and D")
+    p.set_defaults(func=cmd_analyze)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return func(args)
+    except USER_ERRORS as exc:
+        print(f"gripforge {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"gripforge {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,80 @@
+"""The analysis: fast path equals the naive path, solver backends agree, linear scaling, diagnostics."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+
+from fem.analysis import Model
+from fem.errors import FemError
+from fem.scene import scene_from_dict
+from tests.fem.scenes import small_gripper
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return scene_from_dict(small_gripper(3, 3, shape=[5, 4, 8]))
+
+
+@pytest.fixture(scope="module")
+def design(scene):
+    return np.random.default_rng(0).uniform(0.1, 1.0, size=(3, scene.grid.n_elements))
+
+
+def test_naive_path_gives_the_same_analysis(scene, design) -> None:
+    fast = Model(scene).evaluate(design)
+    slow = Model(scene, naive=True).evaluate(design)
+    assert fast.strain_energy_mJ == pytest.approx(slow.strain_energy_mJ, rel=1e-10)
+    assert fast.output_displacement_mm == pytest.approx(slow.output_displacement_mm, rel=1e-10)
+    for name, g in fast.gradients.items():
+        np.testing.assert_allclose(g, slow.gradients[name], rtol=1e-8, atol=1e-12 * np.abs(g).max())
+
+
+def test_amg_and_direct_agree(scene, design) -> None:
+    direct = Model(scene).evaluate(design)
+    amg = Model(scene, elastic_solver=("amg", {"tol": 1e-10})).evaluate(design)
+    assert amg.converged, amg.reason
+    assert amg.strain_energy_mJ == pytest.approx(direct.strain_energy_mJ, rel=1e-7)
+    np.testing.assert_allclose(amg.gradients["output_displacement"], direct.gradients["output_displacement"],
+                               rtol=1e-5, atol=1e-7 * np.abs(direct.gradients["output_displacement"]).max())
+    assert any(s["method"] == "amg" and s["iterations"] > 0 for s in amg.solves)
+
+
+def test_a_solve_that_misses_its_tolerance_is_reported(scene, design) -> None:
+    ev = Model(scene, elastic_solver=("amg", {"tol": 1e-12, "maxiter": 2, "max_coarse": 10})).evaluate(design)
+    assert not ev.converged
+    assert "above tolerance" in ev.reason
+
+
+def test_results_scale_exactly_with_the_pressure() -> None:
+    values = {}
+    for scale in (1.0, 1e3):
+        d = copy.deepcopy(small_gripper(3, 1))
+        d["pressure"][1]["value_MPa"] *= scale
+        m = Model(scene_from_dict(d))
+        values[scale] = m.evaluate(m.scene.uniform_design())
+    a, b = values[1.0], values[1e3]
+    assert b.output_displacement_mm == pytest.approx(1e3 * a.output_displacement_mm, rel=1e-9)
+    assert b.strain_energy_mJ == pytest.approx(1e6 * a.strain_energy_mJ, rel=1e-9)
+    assert b.energy_loss == pytest.approx(1e6 * a.energy_loss, rel=1e-9)
+
+
+def test_vacuum_closes_the_gripper_and_loses_energy() -> None:
+    m = Model(scene_from_dict(small_gripper(3, 3)))
+    ev = m.evaluate(m.scene.uniform_design())
+    assert ev.strain_energy_mJ > 0 and ev.energy_loss > 0
+    assert np.all(ev.p <= 1e-18) and ev.p.min() == pytest.approx(-1.5e-4)
+
+
+def test_bad_designs_fail_before_any_solve(scene) -> None:
+    m = Model(scene)
+    with pytest.raises(FemError, match="shape"):
+        m.evaluate(np.full((2, scene.grid.n_elements), 0.5))
+    with pytest.raises(FemError, match=r"\[0, 1\]"):
+        m.evaluate(np.full((3, scene.grid.n_elements), 1.5))
+    with pytest.raises(FemError, match="finite"):
+        m.evaluate(np.full((3, scene.grid.n_elements), np.nan))
+    with pytest.raises(FemError, match="unknown gradient"):
+        m.evaluate(scene.uniform_design(), gradients=("compliance",))

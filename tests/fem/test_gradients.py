@@ -1,0 +1,67 @@
+"""Adjoint gradients against central finite differences (shared/METHOD.md section 3)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fem.analysis import Model
+from fem.scene import scene_from_dict
+from tests.fem.scenes import small_gripper
+
+FUNCS = {
+    "strain_energy": lambda ev: ev.strain_energy_mJ,
+    "output_displacement": lambda ev: ev.output_displacement_mm,
+    "energy_loss": lambda ev: ev.energy_loss,
+    "volume": lambda ev: ev.volume_fractions.sum(),
+}
+
+
+def _check(model: Model, x: np.ndarray, rng: np.random.Generator, n_probe: int = 6, h: float = 1e-5) -> None:
+    ev = model.evaluate(x)
+    assert ev.converged, ev.reason
+    for name, value in FUNCS.items():
+        grad = ev.gradients[name]
+        # probe the largest-magnitude entries and a few random ones, per material
+        for k in range(model.m):
+            idx = np.concatenate([np.argsort(-np.abs(grad[k]))[:n_probe // 2],
+                                  rng.choice(x.shape[1], n_probe // 2, replace=False)])
+            for e in idx:
+                xp, xm = x.copy(), x.copy()
+                xp[k, e] += h
+                xm[k, e] -= h
+                fd = (value(model.evaluate(xp, gradients=())) - value(model.evaluate(xm, gradients=()))) / (2 * h)
+                scale = max(np.abs(grad[k]).max(), 1e-300)
+                err = abs(fd - grad[k, e]) / scale
+                assert err < 1e-5, f"{name} d/dx[{k},{e}]: adjoint {grad[k, e]:.6e} vs FD {fd:.6e} (rel {err:.1e})"
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("n_materials", [1, 3])
+def test_gradients_darcy(dim: int, n_materials: int) -> None:
+    rng = np.random.default_rng(10 * dim + n_materials)
+    model = Model(scene_from_dict(small_gripper(dim, n_materials)))
+    x = rng.uniform(0.2, 0.9, size=(n_materials, model.grid.n_elements))
+    _check(model, x, rng)
+
+
+def test_gradients_without_darcy_point_load() -> None:
+    rng = np.random.default_rng(3)
+    model = Model(scene_from_dict(small_gripper(3, 2, darcy=False)))
+    x = rng.uniform(0.2, 0.9, size=(2, model.grid.n_elements))
+    _check(model, x, rng)
+
+
+def test_dropping_the_load_term_gives_wrong_gradients() -> None:
+    """The design-dependent load term matters: without it the SE gradient is visibly wrong."""
+    rng = np.random.default_rng(4)
+    model = Model(scene_from_dict(small_gripper(3, 1)))
+    x = rng.uniform(0.2, 0.9, size=(1, model.grid.n_elements))
+    ev = model.evaluate(x)
+    g = model.grid
+    ue = ev.u[g.element_dofs]
+    _, de = model.interp.modulus_and_gradient(ev.r)
+    elastic_only = model.filter.apply_transpose(
+        -de * np.einsum("ij,ij->i", ue @ model.elements.stiffness, ue)[None, :])
+    full = ev.gradients["strain_energy"]
+    assert np.abs(full - elastic_only).max() > 1e-2 * np.abs(full).max()

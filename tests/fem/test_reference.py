@@ -1,0 +1,29 @@
+"""The three peer first-iteration values of shared/REFERENCE.md, through `gripforge analyze`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from loop.cli import main
+
+SCENES = Path(__file__).resolve().parents[2] / "experiments" / "scenes"
+
+REFERENCE = {
+    "topress_arch": 3.283753e6,  # Kumar & Langelaar, TOPress (2D Darcy arch)
+    "topress3d_base": 8.306023e6,  # Kumar, TOPress3D base problem
+    "top3d_cantilever": 28354.78,  # Liu & Tovar, top3d cantilever
+}
+
+
+@pytest.mark.parametrize("name", sorted(REFERENCE))
+def test_first_iteration_compliance_matches_peer_code(name: str, capsys: pytest.CaptureFixture) -> None:
+    code = main(["analyze", str(SCENES / f"{name}.toml"), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0
+    assert out["converged"]
+    assert out["strain_energy"] == pytest.approx(REFERENCE[name], rel=1e-6)
+    for key in ("output_displacement_mm", "energy_loss", "volume_fractions", "solves"):
+        assert key in out
