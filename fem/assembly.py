@@ -68,7 +68,9 @@ class PatternAssembler:
         data = self._maps[0] @ coefficients[0]
         for s, c in zip(self._maps[1:], coefficients[1:], strict=True):
             data += s @ c
-        return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n_free, self.n_free), copy=False)
+        mat = sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n_free, self.n_free), copy=False)
+        mat.indices, mat.indptr = self.indices, self.indptr  # the very same objects: solvers may key on them
+        return mat
 
 
 def assemble_coo(

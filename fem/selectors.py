@@ -174,7 +174,7 @@ def parse_selector(text: str, field: str = "selector") -> Selector:
     while pos < len(stripped):
         m = _TOKEN.match(stripped, pos)
         if not m:
-            raise FemError(f"{field}: cannot read {stripped[pos:]!r} in selector {text!r}; use faces "
+            raise FemError(f"{field}: cannot read {stripped[pos:].strip()!r} in selector {text!r}; use faces "
                            "(xmin..zmax), all, box(a:b, ...), plane(x=v), &, |, ~ and parentheses")
         tokens.append(m.group(1))
         pos = m.end()
@@ -218,9 +218,13 @@ def _parse_factor(tokens: list[str], text: str, field: str) -> tuple[Selector, l
         return _parse_box(tok, text, field), rest
     if tok.startswith("plane("):
         m = re.fullmatch(r"plane\(\s*([xyz])\s*=\s*([-+0-9.eE]+)\s*\)", tok)
-        if not m:
-            raise FemError(f"{field}: write a plane as plane(x=12.5), got {tok!r}")
-        return Plane(m.group(1), float(m.group(2))), rest
+        try:
+            value = float(m.group(2)) if m else None
+        except ValueError:
+            value = None
+        if value is None:
+            raise FemError(f"{field}: write a plane as plane(x=12.5) with a number in mm, got {tok!r}")
+        return Plane(m.group(1), value), rest
     if re.fullmatch(r"[xyz](min|max)", tok):
         return Face(tok), rest
     raise FemError(f"{field}: unexpected {tok!r} in selector {text!r}")

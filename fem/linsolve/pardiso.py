@@ -73,7 +73,8 @@ class Pardiso:
         self._iparm[7] = 2  # iterative refinement steps
         self._iparm[9] = 8  # pivot perturbation 1e-8
         self._iparm[34] = 1  # zero-based indices
-        self._pattern: tuple[int, int] | None = None
+        self._pattern: tuple | None = None
+        self._pattern_arrays: tuple | None = None
         self._indptr = self._indices = None
         self._upper_mask: np.ndarray | None = None
         self._data: np.ndarray | None = None
@@ -105,7 +106,10 @@ class Pardiso:
 
     def factor(self, A: sp.csr_matrix) -> None:
         """Factorise ``A`` (full symmetric CSR); the analysis is redone only for a new pattern."""
-        key = (id(A.indices), A.nnz)
+        # The pattern is identified by the memory of its index arrays; holding a
+        # reference to them (``_pattern_arrays``) keeps that memory from being
+        # recycled by another pattern while this analysis is in use.
+        key = (A.indices.__array_interface__["data"][0], A.indptr.__array_interface__["data"][0], A.shape, A.nnz)
         if key != self._pattern:
             if self._pattern is not None:
                 self.release()
@@ -119,6 +123,7 @@ class Pardiso:
             self._data = np.ascontiguousarray(A.data[self._upper_mask], dtype=float)
             self._call(11)
             self._pattern = key
+            self._pattern_arrays = (A.indices, A.indptr)
         else:
             self._data = np.ascontiguousarray(A.data[self._upper_mask], dtype=float)
         self._call(22)
@@ -137,6 +142,7 @@ class Pardiso:
         if self._pattern is not None:
             self._call(-1)
             self._pattern = None
+            self._pattern_arrays = None
 
     def __del__(self) -> None:
         try:

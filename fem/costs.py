@@ -1,0 +1,150 @@
+"""The paper's cost functions (eq. 4-9) and plain compliance, with gradients.
+
+With the closing displacement ``delta = closing_sign * D`` (mm, positive when
+the gripper closes), the strain energy ``SE`` (mJ), the energy loss ``EL``
+and a penalty exponent ``n > 0``:
+
+.. math::
+
+    \\phi_{unpen} = -\\delta / SE^{1/n},\\qquad
+    \\phi_{lin} = \\phi_{unpen} + (EL - E_{id}) / B,\\qquad
+    \\phi_{exp} = \\phi_{unpen} + A\\, e^{(EL - E_{id}) / B}
+
+(the paper prints ``phi_1 / phi_2`` with ``phi_2 = 1/SE^{1/n}``, a sign
+slip; the intent is a large closing displacement at a small strain energy).
+Their gradients follow by the chain rule from those of ``D``, ``SE`` and
+``EL``:
+
+.. math::
+
+    \\frac{d\\phi_{unpen}}{dx} = -\\frac{\\delta'}{SE^{1/n}}
+        + \\frac{\\delta\\, SE'}{n\\, SE^{1 + 1/n}}
+
+``compliance`` is ``SE`` itself (the benchmark problems).
+
+Defaults for ``A``, ``B`` and ``E_id`` (``"auto"``), so that a user need not
+know the Darcy model's energy scale:
+
+* ``E_id``: the loss of the sealed reference design, every element solid
+  (``r_1 = 1``): the least loss the Darcy model allows on the scene;
+* linear penalty: ``B = (EL_0 - E_id) / |phi_unpen,0|``, so that at the
+  initial design the penalty weighs as much as the unpenalised cost;
+* exponential penalty: ``B = (EL_0 - E_id) / 4`` and ``A = |phi_unpen,0| / e^4``:
+  the penalty also starts equal to ``|phi_unpen,0|`` but falls by ``e^-4``
+  once the loss reaches ``E_id``, and grows as steeply as the paper intends
+  while the design leaks.
+
+(``EL_0`` and ``phi_unpen,0`` are taken at the initial design.)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from fem.analysis import Evaluation
+from fem.errors import FemError
+
+COSTS = ("compliance", "unpen", "lin", "exp")
+_EXP_SPAN = 4.0
+
+
+@dataclass(frozen=True)
+class CostFunction:
+    """A cost of the state, with parameters.
+
+    Parameters
+    ----------
+    kind : {'compliance', 'unpen', 'lin', 'exp'}
+    n : float
+        Strain-energy exponent, any positive real.
+    A, B, E_id : float or None
+        Penalty parameters; None means "resolve automatically" (see the module docstring).
+    closing_sign : float
+        ``delta = closing_sign * D``.
+    """
+
+    kind: str = "lin"
+    n: float = 1.0
+    A: float | None = None
+    B: float | None = None
+    E_id: float | None = None
+    closing_sign: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in COSTS:
+            raise FemError(f"cost must be one of {COSTS}, got {self.kind!r}")
+        if not (isinstance(self.n, (int, float)) and math.isfinite(self.n) and self.n > 0):
+            raise FemError(f"cost n must be a positive real number (paper: 1, 2, 4), got {self.n!r}")
+        if self.B is not None and not (math.isfinite(self.B) and self.B > 0):
+            raise FemError(f"cost B must be positive, got {self.B}")
+        if self.A is not None and not (math.isfinite(self.A) and self.A > 0):
+            raise FemError(f"cost A must be positive, got {self.A}")
+
+    @property
+    def needs_output(self) -> bool:
+        return self.kind != "compliance"
+
+    @property
+    def needs_energy_loss(self) -> bool:
+        return self.kind in ("lin", "exp")
+
+    @property
+    def gradients(self) -> tuple[str, ...]:
+        if self.kind == "compliance":
+            return ("strain_energy", "volume")
+        base = ("strain_energy", "output_displacement", "volume")
+        return base + (("energy_loss",) if self.needs_energy_loss else ())
+
+    def unpenalised(self, ev: Evaluation) -> float:
+        delta = self.closing_sign * ev.output_displacement_mm
+        return -delta / ev.strain_energy_mJ ** (1.0 / self.n)
+
+    def resolve(self, initial: Evaluation, sealed_loss: float | None) -> CostFunction:
+        """Fill in the automatic ``A``, ``B`` and ``E_id`` from the initial design."""
+        if not self.needs_energy_loss:
+            return self
+        e_id = self.E_id if self.E_id is not None else sealed_loss
+        if e_id is None:
+            raise FemError("cost E_id is 'auto' but no sealed reference loss was given")
+        span = initial.energy_loss - e_id
+        if not span > 0:
+            span = max(abs(initial.energy_loss), 1e-300)
+        scale = max(abs(self.unpenalised(initial)), 1e-12)
+        if self.kind == "lin":
+            b = self.B if self.B is not None else span / scale
+            return replace(self, B=b, E_id=e_id)
+        b = self.B if self.B is not None else span / _EXP_SPAN
+        a = self.A if self.A is not None else scale / math.exp(_EXP_SPAN)
+        return replace(self, A=a, B=b, E_id=e_id)
+
+    def value_and_gradient(self, ev: Evaluation) -> tuple[float, np.ndarray]:
+        """Cost and its gradient with respect to the design variables (shape ``(m, nel)``)."""
+        g = ev.gradients
+        se = ev.strain_energy_mJ
+        if self.kind == "compliance":
+            return se, g["strain_energy"]
+        if not se > 0:
+            raise FemError("cost: the strain energy is not positive, so SE^(1/n) is undefined (no load?)")
+        delta = self.closing_sign * ev.output_displacement_mm
+        d_delta = self.closing_sign * g["output_displacement"]
+        s = se ** (1.0 / self.n)
+        value = -delta / s
+        grad = -d_delta / s + delta / (self.n * se * s) * g["strain_energy"]
+        if self.kind == "unpen":
+            return value, grad
+        if self.B is None or self.E_id is None or (self.kind == "exp" and self.A is None):
+            raise FemError("cost parameters are unresolved: call resolve() with the initial design first")
+        z = (ev.energy_loss - self.E_id) / self.B
+        if self.kind == "lin":
+            return value + z, grad + g["energy_loss"] / self.B
+        if z > 700:
+            raise FemError(f"cost exp: exponent (EL - E_id)/B = {z:.3g} overflows; increase B")
+        pen = self.A * math.exp(z)
+        return value + pen, grad + pen / self.B * g["energy_loss"]
+
+    def parameters(self) -> dict:
+        return {"kind": self.kind, "n": self.n, "A": self.A, "B": self.B, "E_id": self.E_id,
+                "closing_sign": self.closing_sign}

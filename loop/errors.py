@@ -1,0 +1,8 @@
+"""The one exception type of :mod:`loop` for mistakes a user can make."""
+
+
+class LoopError(ValueError):
+    """Bad input to the loop layer: a genome, a campaign setting, a log file.
+
+    The message names the offending field and how to fix it.
+    """
