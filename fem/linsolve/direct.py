@@ -3,6 +3,16 @@
 A direct factor is robust to any stiffness contrast (crisp 0/1 designs with
 ``E_min = 1e-9 E``) and serves every right-hand side of an analysis: the
 forward solve and all adjoint solves cost one factorisation.
+
+Precision (PARDISO only):
+
+* ``'double'``: a float64 factor; the solve is one substitution;
+* ``'single'``: a float32 factor (about 2-3x faster, half the memory), then
+  conjugate gradients in float64 preconditioned by it (:mod:`fem.linsolve.refine`)
+  to the tolerance, warm-started from the previous solution when given;
+* ``'auto'``: single while the refinement needs at most ``max_refine``
+  iterations, then double for the rest of the run (badly conditioned,
+  crisp late iterates), and double at once if the float32 factor breaks down.
 """
 
 from __future__ import annotations
@@ -14,6 +24,7 @@ import scipy.sparse.linalg as spla
 from fem.errors import FemError
 from fem.linsolve import pardiso
 from fem.linsolve.base import LinearSolver
+from fem.linsolve.refine import block_pcg
 
 
 class DirectSolver(LinearSolver):
@@ -26,12 +37,21 @@ class DirectSolver(LinearSolver):
     tol : float
         Relative residual a solve must reach to count as converged (checked
         after every solve; a singular or badly conditioned system fails it).
+    precision : {'double', 'single', 'auto'}
+        Factor precision (see the module docstring); SuperLU is always double.
+    refine_tol : float
+        Residual tolerance of the float64 refinement of a float32 factor.
+    max_refine : int
+        Refinement iterations above which ``'auto'`` turns to double.
     """
 
     name = "direct"
 
-    def __init__(self, backend: str = "auto", tol: float = 1e-6) -> None:
+    def __init__(self, backend: str = "auto", tol: float = 1e-6, precision: str = "auto",
+                 refine_tol: float = 1e-8, max_refine: int = 6) -> None:
         super().__init__(tol)
+        if precision not in ("double", "single", "auto"):
+            raise FemError(f"direct solver precision must be 'double', 'single' or 'auto', got {precision!r}")
         if backend not in ("auto", "pardiso", "superlu"):
             raise FemError(f"direct solver backend must be 'auto', 'pardiso' or 'superlu', got {backend!r}")
         if backend == "auto":
@@ -39,17 +59,41 @@ class DirectSolver(LinearSolver):
         if backend == "pardiso" and not pardiso.available():
             raise FemError("direct solver backend 'pardiso' needs MKL: pip install pypardiso (x86_64 only)")
         self.backend = backend
-        self.name = f"direct:{backend}"
-        self._pardiso = pardiso.Pardiso() if backend == "pardiso" else None
+        self.precision = precision if backend == "pardiso" else "double"
+        self.refine_tol = refine_tol
+        self.max_refine = max_refine
+        self._single = self.precision in ("single", "auto")
+        self._pardiso = pardiso.Pardiso(single=self._single) if backend == "pardiso" else None
         self._lu = None
+        self.name = f"direct:{backend}" + (":single" if self._single else "")
+
+    def _use_double(self) -> None:
+        if self._pardiso is not None:
+            self._pardiso.release()
+        self._single = False
+        self._pardiso = pardiso.Pardiso(single=False)
+        self.name = "direct:pardiso"
 
     def _setup(self, A: sp.csr_matrix) -> None:
-        if self._pardiso is not None:
-            self._pardiso.factor(A)
-        else:
+        if self._pardiso is None:
             self._lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+            return
+        try:
+            self._pardiso.factor(A)
+        except FemError:
+            if not (self._single and self.precision == "auto"):
+                raise
+            self._use_double()
+            self._pardiso.factor(A)
 
     def _solve(self, b: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, int]:
-        if self._pardiso is not None:
+        if self._pardiso is None:
+            return self._lu.solve(b), 0
+        if not self._single:
             return self._pardiso.solve(b), 0
-        return self._lu.solve(b), 0
+        cols = b[:, None] if b.ndim == 1 else b
+        start = None if x0 is None else (x0[:, None] if x0.ndim == 1 else x0)
+        x, iterations, ok = block_pcg(self.A, cols, self._pardiso.solve, self.refine_tol, 4 * self.max_refine, start)
+        if self.precision == "auto" and (iterations > self.max_refine or not ok):
+            self._use_double()  # from the next matrix on
+        return (x[:, 0] if b.ndim == 1 else x), iterations

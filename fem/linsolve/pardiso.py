@@ -60,11 +60,13 @@ class Pardiso:
 
     Parameters
     ----------
-    threads : int or None
-        MKL threads; None keeps MKL's default (all cores).
+    single : bool
+        Factorise and substitute in float32 (half the memory traffic of the
+        factor); the caller refines in float64 (see :mod:`fem.linsolve.direct`).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, single: bool = False) -> None:
+        self.dtype = np.float32 if single else np.float64
         self._fn = _library()
         self._pt = np.zeros(64, dtype=np.int64)
         self._iparm = np.zeros(64, dtype=np.int32)
@@ -72,6 +74,7 @@ class Pardiso:
         self._iparm[1] = 2  # nested dissection (METIS) ordering
         self._iparm[7] = 2  # iterative refinement steps
         self._iparm[9] = 8  # pivot perturbation 1e-8
+        self._iparm[27] = 1 if single else 0  # single-precision factor
         self._iparm[34] = 1  # zero-based indices
         self._pattern: tuple | None = None
         self._pattern_arrays: tuple | None = None
@@ -86,7 +89,7 @@ class Pardiso:
         x = None if b is None else np.zeros_like(b, order="F")
         bb = None if b is None else np.asfortranarray(b)
         i32 = ctypes.c_int32
-        dummy = np.zeros(1)
+        dummy = np.zeros(1, dtype=self.dtype)
         self._fn(
             self._pt.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
             ctypes.byref(i32(1)), ctypes.byref(i32(1)), ctypes.byref(i32(_MTYPE_SPD)),
@@ -120,12 +123,12 @@ class Pardiso:
             self._indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
             self._indices = A.indices[self._upper_mask].astype(np.int32)
             self.n = A.shape[0]
-            self._data = np.ascontiguousarray(A.data[self._upper_mask], dtype=float)
+            self._data = np.ascontiguousarray(A.data[self._upper_mask], dtype=self.dtype)
             self._call(11)
             self._pattern = key
             self._pattern_arrays = (A.indices, A.indptr)
         else:
-            self._data = np.ascontiguousarray(A.data[self._upper_mask], dtype=float)
+            self._data = np.ascontiguousarray(A.data[self._upper_mask], dtype=self.dtype)
         self._call(22)
 
     @property
@@ -135,7 +138,8 @@ class Pardiso:
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """Forward and back substitution for one or several right-hand sides."""
-        return self._call(33, np.asarray(b, dtype=float))
+        x = self._call(33, np.asarray(b, dtype=self.dtype))
+        return x if self.dtype == np.float64 else x.astype(np.float64)
 
     def release(self) -> None:
         """Free MKL's memory for this handle."""

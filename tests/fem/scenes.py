@@ -11,6 +11,9 @@ _MATERIALS_3 = [
 ]
 
 
+DOUBLE = {"precision": "double"}
+
+
 def small_gripper(dim: int = 3, n_materials: int = 3, shape=None, darcy: bool = True) -> dict:
     """A coarse gripper-like scene: vacuum on top, atmosphere elsewhere, symmetry at x = 0."""
     if shape is None:
@@ -21,7 +24,8 @@ def small_gripper(dim: int = 3, n_materials: int = 3, shape=None, darcy: bool = 
         "dimension": dim,
         "symmetry": ["xmin"],
         "grid": {"shape": list(shape), "element_size_mm": 2.0},
-        "elasticity": {"poisson": 0.45, "penalty": 3.0, "emin_ratio": 1e-4},
+        # exact (double-precision) factors: finite-difference checks need solves far below their step
+        "elasticity": {"poisson": 0.45, "penalty": 3.0, "emin_ratio": 1e-4, "solver": ["direct", DOUBLE]},
         "materials": copy.deepcopy(_MATERIALS_3[:n_materials]),
         "filter": {"radius_mm": 3.0},
         "supports": [{"where": "zmax"}],
@@ -31,7 +35,7 @@ def small_gripper(dim: int = 3, n_materials: int = 3, shape=None, darcy: bool = 
         scene["elasticity"]["formulation"] = "plane_strain"
         scene["elasticity"]["thickness_mm"] = 50.0
     if darcy:
-        scene["darcy"] = {"eta": 0.3, "beta": 8.0}
+        scene["darcy"] = {"eta": 0.3, "beta": 8.0, "solver": ["direct", DOUBLE]}
         scene["pressure"] = [{"where": faces, "value_MPa": 0.0}, {"where": "zmax", "value_MPa": -1.5e-4}]
     else:
         scene["loads"] = [{"where": "zmin & xmax", "force_N": [-1e-3] + [0.0] * (dim - 1)}]

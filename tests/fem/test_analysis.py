@@ -23,9 +23,12 @@ def design(scene):
     return np.random.default_rng(0).uniform(0.1, 1.0, size=(3, scene.grid.n_elements))
 
 
+DOUBLE = ("direct", {"precision": "double"})
+
+
 def test_naive_path_gives_the_same_analysis(scene, design) -> None:
-    fast = Model(scene).evaluate(design)
-    slow = Model(scene, naive=True).evaluate(design)
+    fast = Model(scene, elastic_solver=DOUBLE, pressure_solver=DOUBLE).evaluate(design)
+    slow = Model(scene, naive=True, elastic_solver=DOUBLE, pressure_solver=DOUBLE).evaluate(design)
     assert fast.strain_energy_mJ == pytest.approx(slow.strain_energy_mJ, rel=1e-10)
     assert fast.output_displacement_mm == pytest.approx(slow.output_displacement_mm, rel=1e-10)
     for name, g in fast.gradients.items():
@@ -40,6 +43,17 @@ def test_amg_and_direct_agree(scene, design) -> None:
     np.testing.assert_allclose(amg.gradients["output_displacement"], direct.gradients["output_displacement"],
                                rtol=1e-5, atol=1e-7 * np.abs(direct.gradients["output_displacement"]).max())
     assert any(s["method"] == "amg" and s["iterations"] > 0 for s in amg.solves)
+
+
+def test_single_precision_factor_refined_to_double_accuracy(scene, design) -> None:
+    double = Model(scene, elastic_solver=DOUBLE, pressure_solver=DOUBLE).evaluate(design)
+    single = Model(scene, elastic_solver=("direct", {"precision": "single", "refine_tol": 1e-12}),
+                   pressure_solver=("direct", {"precision": "single", "refine_tol": 1e-12})).evaluate(design)
+    assert single.converged, single.reason
+    assert any(s["method"].endswith(":single") and s["iterations"] >= 1 for s in single.solves)
+    assert single.strain_energy_mJ == pytest.approx(double.strain_energy_mJ, rel=1e-9)
+    g, h = single.gradients["output_displacement"], double.gradients["output_displacement"]
+    np.testing.assert_allclose(g, h, rtol=1e-6, atol=1e-9 * np.abs(h).max())
 
 
 def test_a_solve_that_misses_its_tolerance_is_reported(scene, design) -> None:
