@@ -261,13 +261,8 @@ class Model:
         energy_loss = 0.0
         if self.darcy is not None:
             kc, dc, dkc, ddc = self.darcy.coefficients(r[0])
-            A = self.pressure_assembler.assemble(kc, dc)
-            pe_bar = self.p_bar[g.element_nodes]
-            resid = self._element_apply(pe_bar, kc, dc)  # A_full p_bar
-            p_free, info = self._solve("pressure", A, -resid[self.free_p])
+            p, A, info = self._pressure(kc, dc)
             infos += info
-            p = self.p_bar.copy()
-            p[self.free_p] = p_free
             f = f - self.T @ p
             pe = p[g.element_nodes]
             el_kp = element_quadratic(np.ones(g.n_elements), pe, pe, em.conductance)
@@ -349,6 +344,27 @@ class Model:
             gradients=grads, solves=[i.as_dict() for i in infos], converged=not bad, reason="; ".join(bad),
             u=u, p=p, r=r, E=E, seconds=time.perf_counter() - t0,
         )
+
+    def _pressure(self, kc: np.ndarray, dc: np.ndarray):
+        """Solve ``A(r) p = 0`` with the prescribed pressures; returns ``p`` (all nodes), ``A_ff``, solve infos."""
+        A = self.pressure_assembler.assemble(kc, dc)
+        resid = self._element_apply(self.p_bar[self.grid.element_nodes], kc, dc)  # A_full p_bar
+        p_free, info = self._solve("pressure", A, -resid[self.free_p])
+        p = self.p_bar.copy()
+        p[self.free_p] = p_free
+        return p, A, info
+
+    def energy_loss(self, x: np.ndarray) -> float:
+        """``EL = p^T A p`` of a design, from the Darcy solve alone (0 without Darcy)."""
+        if self.darcy is None:
+            return 0.0
+        r = self.filter.apply(self.check_design(x))
+        kc, dc, _, _ = self.darcy.coefficients(r[0])
+        p, _, _ = self._pressure(kc, dc)
+        pe = p[self.grid.element_nodes]
+        em = self.elements
+        return float(element_quadratic(kc, pe, pe, em.conductance).sum()
+                     + element_quadratic(dc, pe, pe, em.drainage).sum())
 
     def _element_apply(self, pe: np.ndarray, kc: np.ndarray, dc: np.ndarray) -> np.ndarray:
         """``A p`` for a nodal field gathered per element, scattered back to nodes."""

@@ -145,6 +145,21 @@ class CostFunction:
         pen = self.A * math.exp(z)
         return value + pen, grad + pen / self.B * g["energy_loss"]
 
+    def magnitude(self, ev: Evaluation) -> float:
+        """Sum of the absolute values of the cost's terms: a scale that does not cancel.
+
+        (With the automatic ``B`` of the linear penalty the two terms of
+        ``phi_lin`` cancel at the start by design, so the cost itself is no scale.)
+        """
+        if self.kind == "compliance":
+            return abs(ev.strain_energy_mJ)
+        total = abs(self.unpenalised(ev))
+        if self.kind == "lin":
+            total += abs((ev.energy_loss - self.E_id) / self.B)
+        elif self.kind == "exp":
+            total += abs(self.A * math.exp((ev.energy_loss - self.E_id) / self.B))
+        return total
+
     def parameters(self) -> dict:
         return {"kind": self.kind, "n": self.n, "A": self.A, "B": self.B, "E_id": self.E_id,
                 "closing_sign": self.closing_sign}

@@ -144,14 +144,18 @@ def plot_convergence(
 
 
 def material_map(fields: Sequence[np.ndarray], threshold: float = 0.5) -> np.ndarray:
-    """Material index per element: 0 for void, ``m + 1`` for the densest material ``m``.
+    """Material index per element from cascaded variables: 0 for void, ``k`` for material ``k``.
 
-    An element is void when every material field is at most ``threshold``.
+    Follows the multi-material cascade (:func:`fem.geometry.voxels.material_occupancy`):
+    ``r_1`` decides solid or void, each further variable switches to the next material.
     """
-    stack = np.stack([np.asarray(f, dtype=float) for f in fields])
-    idx = np.argmax(stack, axis=0) + 1
-    idx[np.max(stack, axis=0) <= threshold] = 0
-    return idx
+    from fem.geometry.voxels import material_occupancy
+
+    occupancy = material_occupancy(fields, threshold)
+    out = np.zeros(occupancy[0].shape, dtype=np.int32)
+    for k, occ in enumerate(occupancy, start=1):
+        out[occ] = k
+    return out
 
 
 def _slice(field: np.ndarray, dim: int) -> np.ndarray:

@@ -69,6 +69,55 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     return 0 if ev.converged else 1
 
 
+def load_settings(path: str | None, overrides: dict):
+    """Optimiser settings from a TOML file's ``[optimize]`` table, then command-line overrides."""
+    import tomllib
+
+    from fem.optimize import Settings
+
+    table: dict = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise FemError(f"--settings {p}: no such file")
+        try:
+            data = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise FemError(f"--settings {p} is not valid TOML: {exc}") from None
+        extra = sorted(set(data) - {"optimize"})
+        if extra:
+            raise FemError(f"--settings {p}: unknown table(s) {extra}; put the settings in [optimize]")
+        table = dict(data.get("optimize", {}))
+    table.update({k: v for k, v in overrides.items() if v is not None})
+    return Settings.from_dict(table)
+
+
+def cmd_optimize(args: argparse.Namespace) -> int:
+    """Optimise a scene's design and write the run folder."""
+    from fem.analysis import Model
+    from fem.optimize import optimize
+    from fem.run_folder import write_run
+    from fem.scene import load_scene
+
+    scene = load_scene(args.scene)
+    settings = load_settings(args.settings, {"cost": args.cost, "n": args.n, "max_iter": args.max_iter,
+                                             "move": args.move, "optimizer": args.optimizer})
+    model = Model(scene)
+    x0 = scene.uniform_design() if args.init is None else load_design_file(args.init, scene.n_materials)
+    x0 = model.check_design(x0, f"--init {args.init}" if args.init else "initial design")
+    out = Path(args.out) if args.out else Path("runs") / scene.name
+    out.mkdir(parents=True, exist_ok=True)
+    design = optimize(scene, x0, settings, out_dir=out, model=model)
+    write_run(out, model, design, settings, x0)
+    ev = design.evaluation
+    print(f"{design.status}: {design.reason}")
+    print(f"  cost {design.cost_value:.6g} (initial {design.initial_cost:.6g}) after {design.iterations} "
+          f"iterations, {design.seconds:.1f} s")
+    print(f"  SE {ev.strain_energy_mJ:.6g} mJ, D {ev.output_displacement_mm:.6g} mm, EL {ev.energy_loss:.6g}")
+    print(f"  run folder: {out}")
+    return 0 if design.status in ("converged", "max_iter", "stalled") else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gripforge", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -78,6 +127,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--gradients", action="store_true", help="also compute the adjoint gradients of SE and D")
     p.set_defaults(func=cmd_analyze)
+
+    p = sub.add_parser("optimize", help="topology optimisation of a scene (resumes a run folder's checkpoint)")
+    p.add_argument("scene", help="scene file (TOML)")
+    start = p.add_mutually_exclusive_group()
+    start.add_argument("--init", help="design.npz whose 'x' is the initial design")
+    start.add_argument("--uniform", action="store_true", help="start from the scene's uniform design (default)")
+    p.add_argument("--out", help="run folder (default runs/<scene name>)")
+    p.add_argument("--settings", help="TOML file with an [optimize] table")
+    p.add_argument("--cost", choices=("compliance", "unpen", "lin", "exp"))
+    p.add_argument("--n", type=float, help="strain-energy exponent of the cost")
+    p.add_argument("--max-iter", type=int, dest="max_iter")
+    p.add_argument("--move", type=float, help="MMA move limit in (0, 1]")
+    p.add_argument("--optimizer", choices=("mma", "nlopt_mma", "nlopt_ccsaq"))
+    p.set_defaults(func=cmd_optimize)
     return parser
 
 

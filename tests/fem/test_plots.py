@@ -69,10 +69,10 @@ def test_convergence_errors(tmp_path: Path) -> None:
     assert not (tmp_path / "c.png").exists()
 
 
-def test_material_map_picks_densest_above_threshold() -> None:
-    a = np.array([[0.9, 0.2], [0.4, 0.6]])
-    b = np.array([[0.1, 0.7], [0.45, 0.8]])
-    np.testing.assert_array_equal(material_map([a, b]), [[1, 2], [0, 2]])
+def test_material_map_follows_the_cascade() -> None:
+    r1 = np.array([[0.9, 0.9], [0.2, 0.9]])  # topology: solid, solid / void, solid
+    r2 = np.array([[0.1, 0.8], [0.9, 0.7]])  # switches solid elements to material 2
+    np.testing.assert_array_equal(material_map([r1, r2]), [[1, 2], [0, 2]])
 
 
 def _yellow(panel: np.ndarray) -> np.ndarray:
