@@ -7,6 +7,7 @@ line on stderr and a non-zero exit code, never a traceback.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from collections.abc import Callable, Sequence
@@ -118,6 +119,10 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     return 0 if design.status in ("converged", "max_iter", "stalled") else 1
 
 
+#: Modules of :mod:`loop.commands` whose ``register(subparsers)`` adds more sub-commands.
+COMMAND_MODULES: tuple[str, ...] = ()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gripforge", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -141,6 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--move", type=float, help="MMA move limit in (0, 1]")
     p.add_argument("--optimizer", choices=("mma", "nlopt_mma", "nlopt_ccsaq"))
     p.set_defaults(func=cmd_optimize)
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
     return parser
 
 
