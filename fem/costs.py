@@ -76,12 +76,17 @@ class CostFunction:
     def __post_init__(self) -> None:
         if self.kind not in COSTS:
             raise FemError(f"cost must be one of {COSTS}, got {self.kind!r}")
-        if not (isinstance(self.n, (int, float)) and math.isfinite(self.n) and self.n > 0):
+        if isinstance(self.n, bool) or not (isinstance(self.n, (int, float)) and math.isfinite(self.n) and self.n > 0):
             raise FemError(f"cost n must be a positive real number (paper: 1, 2, 4), got {self.n!r}")
-        if self.B is not None and not (math.isfinite(self.B) and self.B > 0):
-            raise FemError(f"cost B must be positive, got {self.B}")
-        if self.A is not None and not (math.isfinite(self.A) and self.A > 0):
-            raise FemError(f"cost A must be positive, got {self.A}")
+        for name in ("A", "B", "E_id"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise FemError(f"cost {name} must be a finite number, or left out for the automatic value; "
+                               f"got {value!r}")
+            if name != "E_id" and not value > 0:
+                raise FemError(f"cost {name} must be positive, got {value}")
 
     @property
     def needs_output(self) -> bool:

@@ -104,6 +104,7 @@ class Settings:
             raise FemError(f"optimize.cost must be one of {COSTS}, got {self.cost!r}")
         if not (isinstance(self.n, (int, float)) and np.isfinite(self.n) and self.n > 0):
             raise FemError(f"optimize.n must be a positive real number (paper: 1, 2, 4), got {self.n!r}")
+        CostFunction(self.cost, self.n, self.A, self.B, self.E_id)  # validates n, A, B and E_id
         if self.optimizer not in OPTIMIZERS:
             raise FemError(f"optimize.optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
         if not (isinstance(self.move, (int, float)) and 0 < self.move <= 1):
@@ -177,6 +178,15 @@ def _fingerprint(scene: Scene, settings: Settings, x0: np.ndarray) -> str:
     return h.hexdigest()[:16]
 
 
+class _AnalysisFailedError(Exception):
+    """An analysis inside the loop missed its tolerance (reported as status 'failed', not raised)."""
+
+    def __init__(self, evaluation: Evaluation, reason: str) -> None:
+        super().__init__(reason)
+        self.evaluation = evaluation
+        self.reason = reason
+
+
 class _Loop:
     """State of one optimisation, checkpointable."""
 
@@ -195,12 +205,14 @@ class _Loop:
         self.scale = 1.0
         self.initial_cost = np.nan
         self.seconds_before = 0.0
+        self.finished: tuple[str, str] | None = None
 
     # --- checkpoints --------------------------------------------------------------
-    def save(self, path: Path, fingerprint: str, seconds: float) -> None:
+    def save(self, path: Path, fingerprint: str, seconds: float, finished: tuple[str, str] | None = None) -> None:
         state = {f"mma_{k}": np.asarray(v) for k, v in self.mma.state_dict().items()}
         atomic_save_npz(
             path, x=self.x, iteration=np.array(self.iteration), scale=np.array(self.scale),
+            finished=np.array(json.dumps(finished)),
             initial_cost=np.array(self.initial_cost), seconds=np.array(seconds),
             history=np.array(json.dumps(self.history)), cost=np.array(json.dumps(self.cost.parameters())),
             fingerprint=np.array(fingerprint), **state,
@@ -219,6 +231,8 @@ class _Loop:
                 self.history = json.loads(str(data["history"]))
                 self.cost = CostFunction(**json.loads(str(data["cost"])))
                 self.mma.load_state_dict({k[4:]: data[k] for k in data.files if k.startswith("mma_")})
+                finished = json.loads(str(data["finished"]))
+                self.finished = tuple(finished) if finished else None
         except (OSError, KeyError, ValueError):
             return False
         return True
@@ -247,7 +261,7 @@ def _start_cost(loop: _Loop) -> None:
         raise FemError(f"cost {cost.kind!r} penalises energy loss, which needs a [darcy] model in the scene")
     ev0 = model.evaluate(loop.x0, gradients=())
     if not ev0.converged:
-        raise FemError(f"the analysis of the initial design failed: {ev0.reason}")
+        raise _AnalysisFailedError(ev0, f"the analysis of the initial design failed: {ev0.reason}")
     sealed = model.energy_loss(np.ones_like(loop.x0)) if cost.needs_energy_loss and cost.E_id is None else None
     loop.cost = cost.resolve(ev0, sealed)
     loop.initial_cost = float(loop.cost.value_and_gradient(_with_zero_gradients(ev0, loop.cost))[0])
@@ -273,8 +287,8 @@ def optimize(
     """Optimise a design from ``x0`` (shape ``(m, nel)`` or ``(m, *grid.shape)``).
 
     Bad settings or a bad initial design fail with :class:`FemError` before any solve.
-    With ``out_dir``, checkpoints go to ``out_dir/checkpoint.npz`` and a matching
-    checkpoint there is resumed.
+    With ``out_dir`` (created if missing), checkpoints go to ``out_dir/checkpoint.npz``
+    and a matching checkpoint there is resumed; a finished run is not iterated again.
     """
     settings = settings or Settings()
     model = model or Model(scene)
@@ -283,23 +297,49 @@ def optimize(
     if settings.optimizer != "mma":
         return _optimize_nlopt(loop, progress)
     fingerprint = _fingerprint(scene, settings, x0)
-    ckpt = Path(out_dir) / "checkpoint.npz" if out_dir is not None else None
+    ckpt = None
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        ckpt = Path(out_dir) / "checkpoint.npz"
     resumed = ckpt is not None and ckpt.is_file() and loop.load(ckpt, fingerprint)
-    if not resumed:
-        _start_cost(loop)
     t_start = time.perf_counter()
+    if not resumed:
+        try:
+            _start_cost(loop)
+        except _AnalysisFailedError as exc:
+            return Design(x=x0, evaluation=exc.evaluation, status="failed", reason=exc.reason, iterations=0,
+                          seconds=time.perf_counter() - t_start, cost=loop.cost, cost_value=float("nan"),
+                          initial_cost=float("nan"))
+    status, reason = loop.finished or ("max_iter", f"reached the iteration cap of {settings.max_iter}")
+    if loop.finished is None:
+        status, reason = _iterate(loop, settings, progress, ckpt, fingerprint, t_start)
+        if ckpt is not None:
+            loop.save(ckpt, fingerprint, loop.seconds_before + time.perf_counter() - t_start, (status, reason))
+    ev_final, final_cost, _ = loop.evaluate(loop.x)
+    if status != "failed" and not final_cost < loop.initial_cost:
+        status, reason = "failed", (f"no better than its start: cost {final_cost:.6g} vs initial "
+                                    f"{loop.initial_cost:.6g} ({reason})")
+    if status != "failed" and not ev_final.converged:
+        status, reason = "failed", f"final analysis: {ev_final.reason}"
+    return Design(
+        x=loop.x, evaluation=ev_final, status=status, reason=reason, iterations=loop.iteration,
+        seconds=loop.seconds_before + time.perf_counter() - t_start, cost=loop.cost, cost_value=final_cost,
+        initial_cost=loop.initial_cost, history=loop.history,
+    )
+
+
+def _iterate(loop: _Loop, settings: Settings, progress: bool | Progress, ckpt: Path | None, fingerprint: str,
+             t_start: float) -> tuple[str, str]:
+    """The MMA iterations; returns the status and reason they end with."""
     bar = progress if isinstance(progress, Progress) else Progress(settings.max_iter, enabled=bool(progress))
-    status, reason = "max_iter", f"reached the iteration cap of {settings.max_iter}"
     try:
         while loop.iteration < settings.max_iter:
             t_it = time.perf_counter()
             ev, value, grad = loop.evaluate(loop.x)
             if not ev.converged:
-                status, reason = "failed", f"iteration {loop.iteration}: {ev.reason}"
-                break
+                return "failed", f"iteration {loop.iteration}: {ev.reason}"
             if not (np.isfinite(value) and np.all(np.isfinite(grad))):
-                status, reason = "failed", f"iteration {loop.iteration}: the cost or its gradient is not finite"
-                break
+                return "failed", f"iteration {loop.iteration}: the cost or its gradient is not finite"
             fval, dfdx = loop.constraints(ev)
             scale = min(loop.scale, 1.0 / max(abs(value), 1e-300))  # keeps the cost O(1) against the volume
             x_new = loop.mma.step(loop.x.ravel(), value * scale, grad.ravel() * scale, fval, dfdx)
@@ -314,29 +354,20 @@ def optimize(
             loop.iteration += 1
             bar.update(loop.iteration, cost=value, SE=ev.strain_energy_mJ, D=ev.output_displacement_mm,
                        EL=ev.energy_loss, change=change)
+            stop = _stopping_rule(loop.history, settings, loop.initial_cost, 1.0 / loop.scale)
             if ckpt is not None and loop.iteration % settings.checkpoint_every == 0:
-                loop.save(ckpt, fingerprint, loop.seconds_before + time.perf_counter() - t_start)
-            stop = _stopping_rule(loop.history, settings, loop.initial_cost)
+                loop.save(ckpt, fingerprint, loop.seconds_before + time.perf_counter() - t_start, stop)
             if stop is not None:
-                status, reason = stop
-                break
+                return stop
     finally:
         if not isinstance(progress, Progress):
             bar.close()
-    ev_final, final_cost, _ = loop.evaluate(loop.x)
-    if status != "failed" and not final_cost < loop.initial_cost:
-        status, reason = "failed", (f"no better than its start: cost {final_cost:.6g} vs initial "
-                                    f"{loop.initial_cost:.6g} ({reason})")
-    if status != "failed" and not ev_final.converged:
-        status, reason = "failed", f"final analysis: {ev_final.reason}"
-    return Design(
-        x=loop.x, evaluation=ev_final, status=status, reason=reason, iterations=loop.iteration,
-        seconds=loop.seconds_before + time.perf_counter() - t_start, cost=loop.cost, cost_value=final_cost,
-        initial_cost=loop.initial_cost, history=loop.history,
-    )
+    return "max_iter", f"reached the iteration cap of {settings.max_iter}"
 
 
-def _stopping_rule(history: list[dict], s: Settings, initial_cost: float) -> tuple[str, str] | None:
+def _stopping_rule(history: list[dict], s: Settings, initial_cost: float, magnitude: float
+                   ) -> tuple[str, str] | None:
+    """The first rule that fires after the last iteration, or None (``magnitude``: the cost's initial size)."""
     last = history[-1]
     if last["change"] < s.change_tol and last["max_constraint"] <= 1e-3:
         return "converged", f"design change {last['change']:.2e} below {s.change_tol:g}"
@@ -348,40 +379,53 @@ def _stopping_rule(history: list[dict], s: Settings, initial_cost: float) -> tup
     if len(costs) > s.stall_window:
         best_before = costs[: -s.stall_window].min()
         best_now = costs.min()
-        if best_before - best_now < s.stall_rel * abs(best_before):
+        if best_before - best_now < s.stall_rel * max(abs(best_before), magnitude):
             return "stalled", (f"the best cost improved by less than {s.stall_rel:g} (relative) "
                                f"in {s.stall_window} iterations")
     return None
 
 
 def _optimize_nlopt(loop: _Loop, progress: bool | Progress) -> Design:
-    """NLopt's CCSA variants drive their own loop (no checkpoints)."""
+    """NLopt's CCSA variants drive their own loop (no checkpoints).
+
+    NLopt's stopping rule is its own: an absolute step below ``1e-2 * change_tol``
+    or a relative cost change below 1e-6 (its first, cautious steps are small, so
+    ``change_tol`` itself would stop it at once).
+    """
     from fem.optimizers import minimize
 
     s = loop.settings
-    _start_cost(loop)
     t0 = time.perf_counter()
+    try:
+        _start_cost(loop)
+    except _AnalysisFailedError as exc:
+        return Design(x=loop.x0, evaluation=exc.evaluation, status="failed", reason=exc.reason, iterations=0,
+                      seconds=time.perf_counter() - t0, cost=loop.cost, cost_value=float("nan"),
+                      initial_cost=float("nan"))
     shape = loop.x.shape
-    cache: dict[str, Evaluation] = {}
+    clock = {"t": t0}
 
     def evaluate(xf: np.ndarray):
         ev, value, grad = loop.evaluate(xf.reshape(shape))
-        cache["last"] = ev
         if not ev.converged:
-            raise FemError(f"analysis failed: {ev.reason}")
+            raise _AnalysisFailedError(ev, f"analysis failed: {ev.reason}")
         fval, dfdx = loop.constraints(ev)
         t = time.perf_counter()
         loop.history.append({"iteration": len(loop.history), "cost": value, "SE": ev.strain_energy_mJ,
                              "D": ev.output_displacement_mm, "EL": ev.energy_loss, "change": np.nan,
                              **{f"vol{k + 1}": float(v) for k, v in enumerate(ev.volume_fractions)},
-                             "max_constraint": float(fval.max()), "seconds": t - evaluate.t})
-        evaluate.t = t
+                             "max_constraint": float(fval.max()), "seconds": t - clock["t"]})
+        clock["t"] = t
         return value * loop.scale, grad.ravel() * loop.scale, fval, dfdx
 
-    evaluate.t = t0
-    res = minimize(evaluate, loop.x0.ravel(), 0.0, 1.0, method=s.optimizer, max_iter=s.max_iter,
-                   options={"xtol": s.change_tol, "inner_maxeval": s.inner_maxeval,
-                            "dual_ftol_rel": s.dual_ftol_rel})
+    try:
+        res = minimize(evaluate, loop.x0.ravel(), 0.0, 1.0, method=s.optimizer, max_iter=s.max_iter,
+                       options={"xtol": 1e-2 * s.change_tol, "ftol_rel": 1e-6, "inner_maxeval": s.inner_maxeval,
+                                "dual_ftol_rel": s.dual_ftol_rel})
+    except _AnalysisFailedError as exc:
+        return Design(x=loop.x0, evaluation=exc.evaluation, status="failed", reason=exc.reason,
+                      iterations=len(loop.history), seconds=time.perf_counter() - t0, cost=loop.cost,
+                      cost_value=float("nan"), initial_cost=loop.initial_cost, history=loop.history)
     x = res.x.reshape(shape)
     ev, value, _ = loop.evaluate(x)
     status = {"converged": "converged", "max_iter": "max_iter"}.get(res.status, "failed")

@@ -120,7 +120,7 @@ def cmd_optimize(args: argparse.Namespace) -> int:
 
 
 #: Modules of :mod:`loop.commands` whose ``register(subparsers)`` adds more sub-commands.
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("loop.commands.export", "loop.commands.baseline")
 
 
 def build_parser() -> argparse.ArgumentParser:
