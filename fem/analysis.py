@@ -162,6 +162,8 @@ class Model:
             self.T = coupling_matrix(g.element_dofs, g.element_nodes, g.n_dofs, g.n_nodes, self.elements.coupling)
             self.T_t = self.T.T.tocsr()
         self._last_u: np.ndarray | None = None
+        self._spring = self._output_spring()
+        self._spring_slots: np.ndarray | None = None
 
     # --- set-up -----------------------------------------------------------------
     def _build_boundary_conditions(self) -> None:
@@ -184,10 +186,13 @@ class Model:
             for c, f in enumerate(load.force_N):
                 self.f_ext[self.dim * nodes + c] += f
         self.l_out = np.zeros(g.n_dofs)
+        self.spring = np.zeros(g.n_dofs)  # the output spring, as a (rank-one per node) stiffness
         if s.output is not None:
             nodes = s.output.where.nodes(g)
             for c, d in enumerate(s.output.direction):
                 self.l_out[self.dim * nodes + c] = d / nodes.size
+            self._spring_nodes = nodes
+            self._spring_k = s.output.spring_N_per_mm / nodes.size
         self.p_bar = np.zeros(g.n_nodes)
         prescribed = np.zeros(g.n_nodes, dtype=bool)
         for cond in s.pressures:  # later entries win where they share nodes
@@ -197,6 +202,41 @@ class Model:
         self.free_p = ~prescribed
         if s.darcy is not None and not self.free_p.any():
             raise FemError("pressure: every node is prescribed, so the Darcy solve has nothing to solve")
+
+    def _output_spring(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The output spring ``k n n^T`` per output node (``n`` the output direction), as free-dof triplets."""
+        s = self.scene
+        if s.output is None or s.output.spring_N_per_mm == 0.0:
+            return None
+        free_index = np.full(self.grid.n_dofs, -1)
+        free_index[self.free_u] = np.arange(int(self.free_u.sum()))
+        d = np.asarray(s.output.direction)
+        rows, cols, vals = [], [], []
+        for node in self._spring_nodes:
+            dofs = free_index[self.dim * node + np.arange(self.dim)]
+            for a in range(self.dim):
+                for b in range(self.dim):
+                    if dofs[a] >= 0 and dofs[b] >= 0 and d[a] * d[b] != 0:
+                        rows.append(dofs[a])
+                        cols.append(dofs[b])
+                        vals.append(self._spring_k * d[a] * d[b])
+        return np.array(rows, dtype=np.int64), np.array(cols, dtype=np.int64), np.array(vals)
+
+    def _add_spring(self, K):
+        """Add the output spring to ``K`` in place, inside its sparsity pattern (same node, so always present)."""
+        rows, cols, vals = self._spring
+        if self.naive:
+            import scipy.sparse as sp
+
+            return (K + sp.csr_matrix((vals, (rows, cols)), shape=K.shape)).tocsr()
+        if self._spring_slots is None:
+            slots = []
+            for r, c in zip(rows, cols, strict=True):
+                lo, hi = K.indptr[r], K.indptr[r + 1]
+                slots.append(lo + int(np.searchsorted(K.indices[lo:hi], c)))
+            self._spring_slots = np.array(slots)
+        np.add.at(K.data, self._spring_slots, vals)
+        return K
 
     # --- helpers ------------------------------------------------------------------
     def check_design(self, x: np.ndarray, field_name: str = "design") -> np.ndarray:
@@ -271,6 +311,8 @@ class Model:
 
         # elasticity: forward and (if needed) the output adjoint in one factor
         K = self.elastic_assembler.assemble(E)
+        if self._spring is not None:
+            K = self._add_spring(K)
         free = self.free_u
         rhs = f[free] if not want_d else np.stack([f[free], self.l_out[free]], axis=1)
         x0 = None

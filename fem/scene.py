@@ -58,11 +58,16 @@ class OutputEdge:
 
     ``closing_sign`` says which sign of ``D`` closes the gripper: the closing
     displacement of the cost functions is ``delta = closing_sign * D``.
+    ``spring_N_per_mm`` is the stiffness of the work piece the output pushes
+    against (the standard output spring of compliant-mechanism design), shared
+    equally by the output nodes along ``direction``: without it a patch of void
+    at the output edge can "move" freely and fake a large displacement.
     """
 
     where: Selector
     direction: tuple[float, ...]
     closing_sign: float = 1.0
+    spring_N_per_mm: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -339,8 +344,9 @@ def scene_from_dict(data: dict) -> Scene:
         if not np.linalg.norm(direction) > 0:
             raise FemError("output.direction must be a non-zero vector")
         closing = ot.get("closing_sign", float, 1.0, check=lambda v: v in (-1.0, 1.0), hint="use 1 or -1")
+        spring = ot.get("spring_N_per_mm", float, 0.0, check=lambda v: v >= 0, hint="a stiffness >= 0")
         ot.finish()
-        output = OutputEdge(where, tuple(direction / np.linalg.norm(direction)), closing)
+        output = OutputEdge(where, tuple(direction / np.linalg.norm(direction)), closing, spring)
     top.finish()
 
     scene = Scene(

@@ -92,3 +92,25 @@ def test_bad_designs_fail_before_any_solve(scene) -> None:
         m.evaluate(np.full((3, scene.grid.n_elements), np.nan))
     with pytest.raises(FemError, match="unknown gradient"):
         m.evaluate(scene.uniform_design(), gradients=("compliance",))
+
+
+def test_output_spring_resists_the_output_and_keeps_gradients_exact() -> None:
+    d = copy.deepcopy(small_gripper(3, 2))
+    free = Model(scene_from_dict(d))
+    d["output"]["spring_N_per_mm"] = 1e-3
+    sprung_scene = scene_from_dict(d)
+    fast, slow = Model(sprung_scene), Model(sprung_scene, naive=True)
+    x = np.random.default_rng(5).uniform(0.2, 0.9, size=(2, free.grid.n_elements))
+    a, b, c = free.evaluate(x), fast.evaluate(x), slow.evaluate(x)
+    assert abs(b.output_displacement_mm) < abs(a.output_displacement_mm)
+    assert b.output_displacement_mm == pytest.approx(c.output_displacement_mm, rel=1e-9)
+    np.testing.assert_allclose(b.gradients["output_displacement"], c.gradients["output_displacement"], rtol=1e-7,
+                               atol=1e-10 * np.abs(c.gradients["output_displacement"]).max())
+    # central difference of D through the sprung model
+    k, e, h = 0, int(np.argmax(np.abs(b.gradients["output_displacement"][0]))), 1e-5
+    xp, xm = x.copy(), x.copy()
+    xp[k, e] += h
+    xm[k, e] -= h
+    fd = (fast.evaluate(xp, gradients=()).output_displacement_mm
+          - fast.evaluate(xm, gradients=()).output_displacement_mm) / (2 * h)
+    assert fd == pytest.approx(b.gradients["output_displacement"][k, e], rel=1e-5)
