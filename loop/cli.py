@@ -16,14 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from fem.errors import FemError
+from loop.errors import LoopError
+from surrogate.errors import SurrogateError
 
-USER_ERRORS: tuple[type[Exception], ...] = (FemError,)
-try:  # the loop package's own error type, where present
-    from loop.errors import LoopError
-
-    USER_ERRORS = (FemError, LoopError)
-except ImportError:  # pragma: no cover - loop.errors arrives with the CPPN work
-    pass
+#: The error types of the three packages: mistakes a user can make, printed in one line.
+USER_ERRORS: tuple[type[Exception], ...] = (FemError, LoopError, SurrogateError)
 
 
 def load_design_file(path: str | Path, n_materials: int) -> np.ndarray:
@@ -120,7 +117,7 @@ def cmd_optimize(args: argparse.Namespace) -> int:
 
 
 #: Modules of :mod:`loop.commands` whose ``register(subparsers)`` adds more sub-commands.
-COMMAND_MODULES: tuple[str, ...] = ("loop.commands.export", "loop.commands.baseline")
+COMMAND_MODULES: tuple[str, ...] = ("loop.commands.export", "loop.commands.baseline", "loop.commands.surrogate")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,159 @@
+"""``gripforge surrogate``: retrain, evaluate and query the grip-force surrogate.
+
+::
+
+    gripforge surrogate retrain --logs DIR [DIR ...] [--designs DIR] [--registry DIR] [--model KIND]
+                                [--params JSON] [--folds 5] [--split design|round] [--seed 0]
+                                [--metric rmse|mae|nll|r2] [--min-gain 0] [--promote] [--report DIR] [--json]
+    gripforge surrogate evaluate [--logs DIR ...] [--designs DIR] [--registry DIR] [--version vN]
+                                 [--report DIR] [--json]
+    gripforge surrogate predict RUN_DIR [RUN_DIR ...] [--registry DIR] [--version vN]
+                                [--objects sphere,cube,coin] [--cycle 0] [--vacuum-kPa KPA] [--json]
+
+Errors a user can cause (a path, a log file, a parameter) print one line on
+stderr and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+DEFAULT_REGISTRY = "surrogates"
+
+
+def _params(text: str | None) -> dict:
+    from surrogate.errors import SurrogateError
+
+    if not text:
+        return {}
+    try:
+        params = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise SurrogateError(f"--params is not valid JSON ({exc}); e.g. --params '{{\"n_members\": 3}}'") from None
+    if not isinstance(params, dict):
+        raise SurrogateError("--params must be a JSON object of model parameters")
+    return params
+
+
+def _fmt_metrics(m: dict | None) -> str:
+    if not m:
+        return "not scored"
+    r2 = "nan" if m["r2"] is None else f"{m['r2']:.3f}"
+    return (f"R^2 {r2}, RMSE {m['rmse_N']:.3f} N, NLL {m['nll']:.3f}, "
+            f"90 % interval covers {100 * m['coverage']['90']:.0f} %")
+
+
+def cmd_retrain(args: argparse.Namespace) -> int:
+    from surrogate.workflow import retrain
+
+    out = retrain(args.logs, args.designs, args.registry, kind=args.model, params=_params(args.params),
+                  n_folds=args.folds, seed=args.seed, split=args.split, metric=args.metric, min_gain=args.min_gain,
+                  force_promote=args.promote, report_dir=args.report)
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    d = out["dataset"]
+    print(f"data: {d['rows']} grasps of {d['designs']} designs, fingerprint {d['fingerprint'][:12]}")
+    for name, m in out["metrics"].items():
+        print(f"  {name}: {_fmt_metrics(m)}")
+    state = "promoted to current" if out["promoted"] else f"stored; current stays {out['current_before']}"
+    print(f"{out['version']} {state}: {out['reason']}")
+    print(f"report: {out['report']}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from surrogate.workflow import evaluate
+
+    out = evaluate(args.registry, args.logs or (), args.designs, args.version, args.report)
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    d = out["dataset"]
+    print(f"{out['version']} on {d['rows']} grasps of {d['designs']} designs:")
+    for name, m in out["metrics"].items():
+        print(f"  {name}: {_fmt_metrics(m)}")
+    print(f"report: {out['report']}")
+    return 0
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    from surrogate.workflow import predict_designs
+
+    objects = [o.strip() for o in args.objects.split(",") if o.strip()]
+    out = predict_designs(args.run_dirs, args.registry, args.version, objects, args.cycle, args.vacuum_kPa)
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"model {out['version']} ({out['kind']}), centre pose, cycle {out['cycle']}, "
+          f"vacuum {out['vacuum_kPa']:g} kPa")
+    print(f"{'design':<24} {'object':<8} {'mean (N)':>9} {'std (N)':>9}")
+    for r in out["predictions"]:
+        print(f"{r['design_id']:<24} {r['object']:<8} {r['mean_N']:9.3f} {r['std_N']:9.3f}")
+    return 0
+
+
+def _guarded(func):
+    """Run a command; a :class:`~surrogate.errors.SurrogateError` becomes one line on stderr and status 2."""
+
+    def run(args: argparse.Namespace) -> int:
+        from surrogate.errors import SurrogateError
+
+        try:
+            return func(args)
+        except SurrogateError as exc:
+            print(f"gripforge surrogate {args.surrogate_command}: error: {exc}", file=sys.stderr)
+            return 2
+
+    run.__doc__ = func.__doc__
+    return run
+
+
+def register(subparsers) -> None:
+    """Add ``surrogate`` with its ``retrain``, ``evaluate`` and ``predict`` sub-commands."""
+    from surrogate.base import MODEL_KINDS
+    from surrogate.registry import METRICS
+    from surrogate.schema import OBJECTS
+    from surrogate.workflow import DEFAULT_KIND, SPLITS
+
+    p = subparsers.add_parser("surrogate", help="learn grip force from simulated designs and grasp logs")
+    sub = p.add_subparsers(dest="surrogate_command", required=True)
+
+    r = sub.add_parser("retrain", help="train on all logs so far plus new ones; promote when better")
+    r.add_argument("--logs", nargs="+", default=[], metavar="DIR", help="new log-store folder(s) (*.parquet)")
+    r.add_argument("--designs", help="design archive: folder of run folders (default: the registry's)")
+    r.add_argument("--registry", default=DEFAULT_REGISTRY, help=f"registry folder (default {DEFAULT_REGISTRY})")
+    r.add_argument("--model", default=DEFAULT_KIND, choices=sorted(MODEL_KINDS), help="model kind")
+    r.add_argument("--params", help="model parameters as a JSON object, e.g. '{\"n_members\": 5}'")
+    r.add_argument("--folds", type=int, default=5, help="design-grouped folds (default 5)")
+    r.add_argument("--split", default="design", choices=SPLITS, help="design folds or forward campaign rounds")
+    r.add_argument("--seed", type=int, default=0, help="seed of the folds and the model (default 0)")
+    r.add_argument("--metric", default="rmse", choices=sorted(METRICS), help="promotion metric (default rmse)")
+    r.add_argument("--min-gain", type=float, default=0.0, dest="min_gain",
+                   help="relative improvement required to promote (default 0)")
+    r.add_argument("--promote", action="store_true", help="promote the new model whatever the comparison says")
+    r.add_argument("--report", help="also write the report into this folder")
+    r.add_argument("--json", action="store_true", help="print one JSON object")
+    r.set_defaults(func=_guarded(cmd_retrain))
+
+    e = sub.add_parser("evaluate", help="score a stored model on logged grasps")
+    e.add_argument("--logs", nargs="+", metavar="DIR", help="log-store folder(s) (default: the registry's)")
+    e.add_argument("--designs", help="design archive (default: the registry's)")
+    e.add_argument("--registry", default=DEFAULT_REGISTRY)
+    e.add_argument("--version", help="model version (default: current)")
+    e.add_argument("--report", help="report folder (default <registry>/reports/<version>-evaluate-<data>)")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=_guarded(cmd_evaluate))
+
+    q = sub.add_parser("predict", help="predicted retention force of run folders at the centre pose")
+    q.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folder(s) written by gripforge optimize")
+    q.add_argument("--registry", default=DEFAULT_REGISTRY)
+    q.add_argument("--version", help="model version (default: current)")
+    q.add_argument("--objects", default=",".join(OBJECTS), help="comma-separated objects (default all)")
+    q.add_argument("--cycle", type=int, default=0, help="gripper cycle count (default 0: fresh)")
+    q.add_argument("--vacuum-kPa", type=float, dest="vacuum_kPa",
+                   help="gauge vacuum in kPa, negative (default: median of the training grasps)")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=_guarded(cmd_predict))

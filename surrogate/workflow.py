@@ -1,0 +1,253 @@
+"""The surrogate's three jobs: retrain on the logs so far, evaluate a stored model, predict designs.
+
+``retrain`` (the rule the loop relies on):
+
+1. the log stores are the registry's remembered ones plus the new ones
+   (``logs.json``); the dataset joins all their grasps with the archive;
+2. one set of grouped splits (design folds, or forward campaign rounds) is
+   drawn with the seed;
+3. on those splits the new model's recipe and the paper's linear fit are
+   scored out of fold; so is the current model's recipe (its kind and
+   parameters), trained in every split only on the grasps of the logs it was
+   trained on, so both models are judged on the same held-out grasps and the
+   comparison answers "does the new model predict unseen designs better";
+4. the new model, fitted on every grasp, is stored as the next version; the
+   ``current`` pointer moves to it only when it is better on the chosen metric
+   (or promotion is forced, or there is no current model);
+5. the report (JSON, Markdown, parity and calibration plot) goes to
+   ``<registry>/reports/<version>/`` (and a copy wherever asked).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sklearn.base import clone
+
+from surrogate.archive import read_design
+from surrogate.base import make_model, model_class, param_names
+from surrogate.baselines import PaperLinear
+from surrogate.dataset import build_dataset, query_dataset
+from surrogate.errors import SurrogateError
+from surrogate.evaluation import cross_val_predict
+from surrogate.metrics import finite_or_none, summarize
+from surrogate.registry import Registry, is_better
+from surrogate.report import write_report
+from surrogate.schema import OBJECTS
+from surrogate.splits import design_folds, round_splits
+
+__all__ = ["DEFAULT_KIND", "evaluate", "predict_designs", "retrain"]
+
+DEFAULT_KIND = "deep_ensemble"
+SPLITS = ("design", "round")
+
+
+def _merge_logs(known: Sequence[str], new: Sequence[str | Path]) -> list[str]:
+    out = []
+    for p in list(known) + [str(Path(p).resolve()) for p in new]:
+        if p not in out:
+            out.append(p)
+    for p in known:
+        if not Path(p).is_dir():
+            raise SurrogateError(f"log store {p}, recorded in the registry's logs.json, no longer exists; "
+                                 "restore it or remove it from logs.json")
+    return out
+
+
+def _splits(dataset, split: str, n_folds: int, seed: int) -> tuple[list, dict]:
+    if split == "design":
+        folds = design_folds(dataset, n_folds, seed)
+        return folds, {"kind": "design", "n_folds": n_folds, "seed": seed,
+                       "description": f"{n_folds} design-grouped folds (seed {seed}): no design in train and test"}
+    if split == "round":
+        folds = round_splits(dataset.rounds, dataset.groups, dataset.rows["timestamp"])
+        names = [f[2] for f in folds]
+        return folds, {"kind": "round", "rounds": names,
+                       "description": f"forward campaign rounds: train on earlier rounds, test on each of {names} "
+                                      "(designs seen in training dropped from the test)"}
+    raise SurrogateError(f"split {split!r}; choose one of {SPLITS}")
+
+
+def _with_seed(kind: str, params: Mapping[str, Any] | None, seed: int) -> dict:
+    params = dict(params or {})
+    names = param_names(model_class(kind))
+    for key in ("seed", "random_state"):
+        if key in names and key not in params:
+            params[key] = seed
+    return params
+
+
+def _scored(name: str, model, dataset, splits, train_mask=None) -> tuple[dict, tuple | None]:
+    try:
+        mean, std = cross_val_predict(model, dataset, splits, train_mask)
+    except SurrogateError as exc:
+        return {"name": name, "metrics": None, "error": str(exc)}, None
+    return {"name": name, "metrics": summarize(dataset.y, mean, std, dataset.objects)}, (mean, std)
+
+
+def retrain(log_dirs: Sequence[str | Path], designs_dir: str | Path | None, registry_root: str | Path, *,
+            kind: str = DEFAULT_KIND, params: Mapping[str, Any] | None = None, n_folds: int = 5, seed: int = 0,
+            split: str = "design", metric: str = "rmse", min_gain: float = 0.0, force_promote: bool = False,
+            report_dir: str | Path | None = None) -> dict:
+    """Train on every log so far plus ``log_dirs``, compare with the current model, store, maybe promote.
+
+    Parameters
+    ----------
+    log_dirs : sequence of path
+        New log stores (may be empty when the registry remembers some).
+    designs_dir : path, optional
+        The design archive; default the registry's remembered one.
+    registry_root : path
+        The registry folder (created when missing).
+    kind, params :
+        The new model's kind (:data:`surrogate.base.MODEL_KINDS`) and parameters.
+    n_folds, seed, split :
+        Grouped splits of the comparison (``'design'`` folds or forward ``'round'`` splits); ``seed`` also
+        seeds the model unless ``params`` sets it.
+    metric, min_gain :
+        Promotion rule (:func:`surrogate.registry.is_better`).
+    force_promote : bool
+        Promote whatever the comparison says.
+    report_dir : path, optional
+        Also write the report there.
+
+    Returns
+    -------
+    dict
+        ``version``, ``promoted``, ``reason``, ``current_before``, ``report``, ``metrics``, ``dataset``.
+    """
+    registry = Registry(registry_root, create=True)
+    state = registry.read_logs_state()
+    logs = _merge_logs(state["log_dirs"], log_dirs)
+    if not logs:
+        raise SurrogateError("no log store: give --logs DIR (the registry remembers none yet)")
+    designs = designs_dir if designs_dir is not None else state["designs_dir"]
+    if designs is None:
+        raise SurrogateError("no design archive: give --designs DIR (the folder of run folders)")
+    designs = str(Path(designs).resolve())
+    model = make_model(kind, _with_seed(kind, params, seed))
+    dataset = build_dataset(logs, designs)
+    splits, split_info = _splits(dataset, split, n_folds, seed)
+
+    new_entry, new_pred = _scored(f"new ({kind})", model, dataset, splits)
+    if new_pred is None:
+        raise SurrogateError(f"the new model cannot be cross-validated: {new_entry['error']}")
+    entries = [new_entry]
+    notes = []
+    current = registry.current()
+    cur_entry = None
+    if current is not None:
+        card = registry.card(current)
+        hashes = [f["sha256"][:16] for f in (card.get("data") or {}).get("log_files", [])]
+        mask = np.isin(dataset.rows["source"], hashes)
+        name = f"current {current} ({card['kind']}), refit on its own logs"
+        if not mask.any():
+            mask, name = None, f"current {current} ({card['kind']}), refit on all logs"
+            notes.append(f"none of {current}'s log files is among today's logs; its recipe was refit on all of them")
+        cur_entry, _ = _scored(name, registry.recipe(current), dataset, splits, mask)
+        if cur_entry["metrics"] is None and mask is not None:
+            notes.append(f"{current} could not be refit on its own logs alone ({cur_entry['error']}); "
+                         "its recipe was refit on all logs")
+            cur_entry, _ = _scored(f"current {current} ({card['kind']}), refit on all logs",
+                                   registry.recipe(current), dataset, splits)
+        entries.append(cur_entry)
+    base_entry, _ = _scored("paper linear fit (SE, D at the centre pose)", PaperLinear(), dataset, splits)
+    entries.append(base_entry)
+
+    if force_promote:
+        promoted, reason = True, "promotion forced (--promote)"
+    elif current is None:
+        promoted, reason = True, "no current model"
+    elif cur_entry is None or cur_entry["metrics"] is None:
+        promoted, reason = True, f"the current model could not be scored ({cur_entry and cur_entry.get('error')})"
+    else:
+        promoted, reason = is_better(new_entry["metrics"], cur_entry["metrics"], metric, min_gain)
+
+    final = clone(model).fit(dataset)
+    metrics = {"cv": new_entry["metrics"], "split": split_info, "compared_with": current,
+               "current_cv": cur_entry["metrics"] if cur_entry else None,
+               "baseline_linear_cv": base_entry["metrics"], "promotion_metric": metric}
+    version = registry.save(final, dataset, metrics=metrics, notes=f"retrain; {reason}")
+    if promoted:
+        registry.promote(version, reason)
+    registry.write_logs_state(logs, designs)
+    entries[0]["name"] = f"new {version} ({kind})"
+    word = "promoted" if promoted else "kept as a candidate"
+    report = {"title": f"surrogate retrain: {version}", "dataset": dataset.summary(), "split": split_info,
+              "models": entries, "logs": logs, "designs": designs,
+              "decision": {"version": version, "promoted": promoted, "reason": reason, "current_before": current,
+                           "current_after": registry.current(),
+                           "summary": f"{version} {word}: {reason}."},
+              "notes": notes}
+    mean, std = new_pred
+    folder = write_report(registry.root / "reports" / version, report, dataset.y, mean, std, dataset.objects)
+    if report_dir is not None:
+        write_report(report_dir, report, dataset.y, mean, std, dataset.objects)
+    return finite_or_none({"version": version, "promoted": promoted, "reason": reason, "current_before": current,
+                           "report": str(folder), "metrics": {e["name"]: e["metrics"] for e in entries},
+                           "dataset": dataset.summary()})
+
+
+def evaluate(registry_root: str | Path, log_dirs: Sequence[str | Path] = (), designs_dir: str | Path | None = None,
+             version: str | None = None, report_dir: str | Path | None = None) -> dict:
+    """Score a stored model (default the current one), as trained, on logged grasps.
+
+    Without ``log_dirs``/``designs_dir`` the registry's remembered ones are
+    used. Scores are given on every grasp and on the grasps of designs the
+    model never saw in training (the honest number).
+    """
+    registry = Registry(registry_root)
+    model, card = registry.load(version)
+    version = card["version"]
+    state = registry.read_logs_state()
+    logs = [str(p) for p in log_dirs] or state["log_dirs"]
+    designs = designs_dir if designs_dir is not None else state["designs_dir"]
+    if not logs or designs is None:
+        raise SurrogateError("evaluate needs --logs and --designs (the registry remembers none)")
+    dataset = build_dataset(logs, designs, model.spec_)
+    mean, std = model.predict(dataset)
+    seen = np.isin(dataset.groups, (card.get("data") or {}).get("design_ids", []))
+    entries = [{"name": f"{version} ({card['kind']}), all grasps", "metrics":
+                summarize(dataset.y, mean, std, dataset.objects)}]
+    if (~seen).any():
+        entries.insert(0, {"name": f"{version} ({card['kind']}), designs it never saw", "metrics":
+                           summarize(dataset.y[~seen], mean[~seen], std[~seen], dataset.objects[~seen])})
+    notes = [f"{int(seen.sum())} of {len(dataset)} grasps belong to designs {version} was trained on; "
+             "scores on them are optimistic"]
+    report = {"title": f"surrogate evaluate: {version}", "dataset": dataset.summary(), "models": entries,
+              "logs": logs, "designs": str(designs), "notes": notes}
+    rows = ~seen if (~seen).any() else np.ones(len(dataset), bool)
+    folder = Path(report_dir) if report_dir is not None else (
+        registry.root / "reports" / f"{version}-evaluate-{dataset.fingerprint[:8]}")
+    write_report(folder, report, dataset.y[rows], mean[rows], std[rows], dataset.objects[rows])
+    return finite_or_none({"version": version, "report": str(folder),
+                           "metrics": {e["name"]: e["metrics"] for e in entries}, "dataset": dataset.summary()})
+
+
+def predict_designs(run_dirs: Sequence[str | Path], registry_root: str | Path, version: str | None = None,
+                    objects: Sequence[str] = OBJECTS, cycle: int = 0, vacuum_kPa: float | None = None) -> dict:
+    """Mean and std of the retention force of each design and object at the centre pose.
+
+    ``vacuum_kPa`` defaults to the median vacuum of the model's training grasps.
+    """
+    registry = Registry(registry_root)
+    model, card = registry.load(version)
+    spec = model.spec_
+    bad = [o for o in objects if o not in spec.objects]
+    if bad or not objects:
+        raise SurrogateError(f"objects {bad or list(objects)}: choose among {list(spec.objects)}")
+    if vacuum_kPa is None:
+        vacuum_kPa = float((card.get("data") or {}).get("vacuum_kPa_median") or -60.0)
+    records = [read_design(p, spec.resolution, spec.channels) for p in run_dirs]
+    dataset = query_dataset(records, spec, objects, cycle=cycle, vacuum_kPa=vacuum_kPa)
+    mean, std = model.predict(dataset)
+    where = {(d, o): i for i, (d, o) in enumerate(zip(dataset.groups.tolist(), dataset.objects.tolist(),
+                                                          strict=True))}
+    rows = [{"design_id": r.design_id, "run_dir": str(p), "object": o, "mean_N": float(mean[where[r.design_id, o]]),
+             "std_N": float(std[where[r.design_id, o]])}
+            for r, p in zip(records, run_dirs, strict=True) for o in objects]
+    return {"version": card["version"], "kind": card["kind"], "cycle": cycle, "vacuum_kPa": vacuum_kPa,
+            "pose": {"dx_mm": 0.0, "dy_mm": 0.0, "tx_deg": 0.0, "ty_deg": 0.0}, "predictions": rows}
