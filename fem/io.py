@@ -26,7 +26,8 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Iterator, Mapping, Sequence
+import tomllib
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path, PurePath
 from typing import IO, Any
 
@@ -126,6 +127,47 @@ def atomic_open(path: PathLike, mode: str = "w", encoding: str = "utf-8") -> Ite
             tmp.unlink()
         raise
     _fsync_dir(path.parent)
+
+
+def atomic_write_with(path: PathLike, write: Callable[[Path], None]) -> Path:
+    """Call ``write(tmp)`` on a temporary path beside ``path``, then rename it over ``path``.
+
+    For writers that insist on a file name (OpenCASCADE's STEP writer); the
+    temporary name keeps the target's suffix, since such writers pick the
+    format by it. On any error the temporary file is removed and ``path`` is
+    left as it was.
+    """
+    path = Path(path)
+    _check_folder(path)
+    try:
+        perm = path.stat().st_mode & 0o7777
+    except FileNotFoundError:
+        perm = 0o666 & ~_umask()
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        write(tmp)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.chmod(tmp, perm)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def read_toml(path: PathLike, what: str) -> dict:
+    """Parse a TOML file; a missing or malformed file is a :class:`FemError` naming ``what``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FemError(f"{what} {path} does not exist; give the path of a .toml file")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise FemError(f"{what} {path} is not valid TOML: {exc}") from None
 
 
 def atomic_write_text(path: PathLike, text: str) -> Path:

@@ -10,7 +10,6 @@ ignored. See ``experiments/scenes/*.toml`` for annotated examples.
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ from fem.darcy import DarcyParameters
 from fem.elements import FORMULATIONS
 from fem.errors import FemError
 from fem.grid import Grid
+from fem.io import read_toml
 from fem.linsolve import SolverOption, parse_option
 from fem.materials import LIBRARY, Material, SimpInterpolation
 from fem.selectors import Selector, parse_selector
@@ -212,14 +212,7 @@ def _solver_option(t: _Table, name: str, default: str) -> SolverOption:
 
 def load_scene(path: str | Path) -> Scene:
     """Read and validate a scene file."""
-    path = Path(path)
-    if not path.is_file():
-        raise FemError(f"scene file {path} does not exist; give the path of a .toml scene")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise FemError(f"scene file {path} is not valid TOML: {exc}") from None
-    return scene_from_dict(data)
+    return scene_from_dict(read_toml(path, "scene file"))
 
 
 def scene_from_dict(data: dict) -> Scene:

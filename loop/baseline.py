@@ -48,7 +48,6 @@ import re
 import subprocess
 import sys
 import time
-import tomllib
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -61,6 +60,7 @@ from typing import Any
 import numpy as np
 
 from fem.errors import FemError
+from fem.io import read_toml
 from fem.optimize import Settings
 from loop.cppn import Genome, genome_for_design, initial_design, layers_for_design, pattern
 from loop.errors import LoopError
@@ -168,12 +168,7 @@ def load_config(path: str | os.PathLike[str], level: str | None = None, init: st
         Override of the output root (relative to the working directory).
     """
     src = Path(path)
-    if not src.is_file():
-        raise LoopError(f"set config {src} does not exist; give a TOML file such as experiments/paper/lin.toml")
-    try:
-        data = tomllib.loads(src.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise LoopError(f"set config {src} is not valid TOML: {exc}") from None
+    data = read_toml(src, "set config")
     unknown = sorted(set(data) - _TOP_KEYS)
     if unknown:
         raise LoopError(f"{src}: unknown key(s) {unknown}; valid keys are {sorted(_TOP_KEYS)}")

@@ -69,19 +69,13 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 def load_settings(path: str | None, overrides: dict):
     """Optimiser settings from a TOML file's ``[optimize]`` table, then command-line overrides."""
-    import tomllib
-
+    from fem.io import read_toml
     from fem.optimize import Settings
 
     table: dict = {}
     if path is not None:
         p = Path(path)
-        if not p.is_file():
-            raise FemError(f"--settings {p}: no such file")
-        try:
-            data = tomllib.loads(p.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise FemError(f"--settings {p} is not valid TOML: {exc}") from None
+        data = read_toml(p, "--settings")
         extra = sorted(set(data) - {"optimize"})
         if extra:
             raise FemError(f"--settings {p}: unknown table(s) {extra}; put the settings in [optimize]")

@@ -36,8 +36,8 @@ import numpy as np
 import trimesh
 
 from fem.errors import FemError
-from fem.geometry._atomic import atomic_write_bytes
 from fem.geometry.cuboids import cover_counts, cuboid_cover, mirror_boxes_x
+from fem.io import atomic_write_bytes
 
 __all__ = [
     "boxes_to_mesh",
@@ -168,6 +168,7 @@ def write_stl(mesh: trimesh.Trimesh, path: str | os.PathLike[str]) -> Path:
     """Write a binary STL (float32 vertices, mm) atomically."""
     if len(mesh.faces) == 0:
         raise FemError(f"mesh for {os.fspath(path)!r} is empty; there is nothing to write")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     return atomic_write_bytes(path, trimesh.exchange.stl.export_stl(mesh))
 
 
@@ -234,6 +235,7 @@ def write_3mf(
             "3D/3dmodel.model": payload,
         }
     )
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     return atomic_write_bytes(path, buf)
 
 

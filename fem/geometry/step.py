@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 
 from fem.errors import FemError
-from fem.geometry._atomic import atomic_write
 from fem.geometry.cuboids import mirror_boxes_x
 from fem.geometry.meshes import PALETTE, _check_name, _origin, spacing
+from fem.io import atomic_write_with
 
 __all__ = ["StepUnavailableError", "step_available", "write_step"]
 
@@ -204,4 +204,5 @@ def write_step(
         if writer.Write(str(tmp)) != IFSelect_ReturnStatus.IFSelect_RetDone:
             raise RuntimeError(f"OpenCASCADE could not write {tmp}")
 
-    return atomic_write(path, write)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    return atomic_write_with(path, write)

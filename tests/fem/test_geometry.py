@@ -26,7 +26,6 @@ from fem.geometry import (
     write_step,
     write_stl,
 )
-from fem.geometry._atomic import atomic_write
 
 NS = {"m": "http://schemas.microsoft.com/3dmanufacturing/core/2015/02"}
 
@@ -270,20 +269,6 @@ def test_export_meshes_writes_stl_per_material_and_one_3mf(tmp_path):
         write_stl(meshes["A85"], tmp_path / "x.stl")
     with pytest.raises(FemError, match="material name"):
         write_3mf({"bad name": meshes["A30"]}, tmp_path / "x.3mf")
-
-
-def test_atomic_write_keeps_old_file_on_failure(tmp_path):
-    target = tmp_path / "f.bin"
-    target.write_bytes(b"old")
-
-    def fail(tmp):
-        tmp.write_bytes(b"half")
-        raise OSError("disk full")
-
-    with pytest.raises(OSError):
-        atomic_write(target, fail)
-    assert target.read_bytes() == b"old"
-    assert [p.name for p in tmp_path.iterdir()] == ["f.bin"]
 
 
 def test_boxes_to_mesh_of_nothing_is_empty():

@@ -219,3 +219,22 @@ def test_csv_torn_header_is_rewritten(tmp_path: Path) -> None:
 def test_read_missing_csv_is_clear_error(tmp_path: Path) -> None:
     with pytest.raises(FemError, match="does not exist"):
         read_csv_rows(tmp_path / "history.csv")
+
+
+def test_atomic_write_with_keeps_old_file_on_failure(tmp_path):
+    from fem.io import atomic_write_with
+
+    target = tmp_path / "f.step"
+    target.write_bytes(b"old")
+
+    def fail(tmp):
+        assert tmp.suffix == ".step"  # writers that pick the format by the suffix see it
+        tmp.write_bytes(b"half")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError):
+        atomic_write_with(target, fail)
+    assert target.read_bytes() == b"old"
+    assert [p.name for p in tmp_path.iterdir()] == ["f.step"]
+    atomic_write_with(target, lambda tmp: tmp.write_bytes(b"new"))
+    assert target.read_bytes() == b"new"
