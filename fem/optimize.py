@@ -11,8 +11,10 @@
 3. one volume constraint per material variable, ``mean(r_k) / limit_k - 1 <= 0``;
 4. one MMA step (:mod:`fem.mma`) inside the move limit,
 
-until the largest design change falls below ``change_tol`` (status
-``converged``) or a stopping rule fires:
+until it converges (status ``converged``): the largest design change falls
+below ``change_tol``, or the cost has settled, every cost of the last
+``cost_window`` iterations within ``cost_tol`` (relative) of the last one, with
+the volume constraints met; or until a stopping rule fires:
 
 * ``max_iter``: the iteration cap;
 * ``stalled``: the best cost improved by less than ``stall_rel`` (relative)
@@ -69,6 +71,9 @@ class Settings:
         MMA move limit as a fraction of the variable range, in (0, 1].
     change_tol : float
         Converged when ``max |x_{k+1} - x_k| < change_tol``.
+    cost_tol, cost_window : float, int
+        Converged when the last ``cost_window`` costs all lie within
+        ``cost_tol * |cost|`` of the last one (and the volumes are met).
     checkpoint_every : int
         Iterations between checkpoints in the run folder.
     stall_window, stall_rel : int, float
@@ -91,6 +96,8 @@ class Settings:
     max_iter: int = 200
     move: float = 0.1
     change_tol: float = 0.01
+    cost_tol: float = 1e-3
+    cost_window: int = 10
     checkpoint_every: int = 10
     stall_window: int = 40
     stall_rel: float = 1e-4
@@ -109,11 +116,11 @@ class Settings:
             raise FemError(f"optimize.optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
         if not (isinstance(self.move, (int, float)) and 0 < self.move <= 1):
             raise FemError(f"optimize.move must lie in (0, 1] (a fraction of the variable range), got {self.move}")
-        for name in ("max_iter", "checkpoint_every", "stall_window", "diverge_window", "inner_maxeval"):
+        for name in ("max_iter", "checkpoint_every", "stall_window", "diverge_window", "inner_maxeval", "cost_window"):
             value = getattr(self, name)
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise FemError(f"optimize.{name} must be a positive integer, got {value!r}")
-        for name in ("change_tol", "stall_rel", "dual_ftol_rel"):
+        for name in ("change_tol", "cost_tol", "stall_rel", "dual_ftol_rel"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value > 0):
                 raise FemError(f"optimize.{name} must be positive, got {value!r}")
@@ -126,7 +133,7 @@ class Settings:
         if unknown:
             raise FemError(f"unknown key(s) {unknown} in [{where}]; valid keys are {sorted(known)}")
         values = dict(data)
-        for name in ("n", "move", "change_tol", "stall_rel", "dual_ftol_rel", "A", "B", "E_id"):
+        for name in ("n", "move", "change_tol", "cost_tol", "stall_rel", "dual_ftol_rel", "A", "B", "E_id"):
             if isinstance(values.get(name), int) and not isinstance(values.get(name), bool):
                 values[name] = float(values[name])
         return cls(**values)
@@ -372,6 +379,12 @@ def _stopping_rule(history: list[dict], s: Settings, initial_cost: float, magnit
     if last["change"] < s.change_tol and last["max_constraint"] <= 1e-3:
         return "converged", f"design change {last['change']:.2e} below {s.change_tol:g}"
     costs = np.array([h["cost"] for h in history])
+    if len(costs) >= s.cost_window and last["max_constraint"] <= 1e-3:
+        window = costs[-s.cost_window:]
+        spread = np.abs(window - window[-1]).max()
+        if spread <= s.cost_tol * abs(window[-1]):
+            return "converged", (f"the cost settled: the last {s.cost_window} costs lie within "
+                                 f"{spread / abs(window[-1]):.1e} of the last (design change {last['change']:.2e})")
     if len(costs) > s.diverge_window:
         tail = costs[-(s.diverge_window + 1):]
         if np.all(np.diff(tail) > 0) and tail[-1] > initial_cost:

@@ -418,3 +418,16 @@ def test_a_checkpoint_of_another_run_is_ignored(tmp_path: Path) -> None:
     fresh = optimize(scene2, scene2.uniform_design(), Settings(cost="lin", max_iter=2), progress=False)
     assert d.iterations == 2
     np.testing.assert_array_equal(d.x, fresh.x)
+
+
+def test_a_settled_cost_counts_as_converged_only_when_feasible() -> None:
+    from fem.optimize import _stopping_rule
+
+    s = Settings(cost_tol=1e-3, cost_window=5, stall_window=100)
+    settled = [-10.0, -50.0, -99.95, -100.0, -99.99, -100.02, -100.01]
+    status, reason = _stopping_rule(_history(settled), s, initial_cost=0.0, magnitude=1.0)
+    assert status == "converged" and "settled" in reason
+    moving = [-10.0, -50.0, -99.0, -100.0, -101.0, -102.0, -103.0]  # 3 % over the window
+    assert _stopping_rule(_history(moving), s, initial_cost=0.0, magnitude=1.0) is None
+    infeasible = [dict(h, max_constraint=0.05) for h in _history(settled)]
+    assert _stopping_rule(infeasible, s, initial_cost=0.0, magnitude=1.0) is None
