@@ -54,23 +54,23 @@ def main() -> None:
     rows = table.to_pylist()
     rep = reports[0]
 
-    def mean(obj: str, pose: tuple[float, float, float, float], phase_cycle=lambda c: True) -> float:
-        f = [r["force_N"] for r in rows if r["object"] == obj and (r["dx_mm"], r["dy_mm"], r["tx_deg"],
-                                                                    r["ty_deg"]) == pose and phase_cycle(r["cycle"])]
-        return round(float(np.mean(f)), 4) if f else float("nan")
+    def centre_mean(obj: str) -> float:
+        """Mean force of the object's first centre block (the fresh gripper's pose 0)."""
+        f = sorted((r["cycle"], r["force_N"]) for r in rows if r["object"] == obj
+                   and r["dx_mm"] == r["dy_mm"] == r["tx_deg"] == r["ty_deg"] == 0.0)[:10]
+        return round(float(np.mean([v for _, v in f])), 4)
 
-    centre = (0.0, 0.0, 0.0, 0.0)
     out = {
         "benchmark": "virtual lab: one full paper protocol (3 objects x 41 poses x 10 repeats + durability)",
         "scene": Path(args.scene).name, "n_elements": scene.grid.n_elements, "n_dofs": scene.grid.n_dofs,
         "solid_elements": int(np.count_nonzero(mm)), "rows": len(rows), "poses_solved": len(rep.pose_force_N),
         "seconds": round(seconds, 2), "target_seconds": 120.0, "within_target": seconds <= 120.0,
         "timings_s": {k: round(v, 3) for k, v in rep.timings_s.items()},
-        "contact_nodes": rep.contact_nodes, "leak_ratio": rep.leak_ratio,
+        "contact_nodes": rep.contact_nodes, "collapse_nodes": rep.collapse_nodes, "leak_ratio": rep.leak_ratio,
         "vacuum_at_gripper_kPa": rep.vacuum_at_gripper_kPa, "effective_vacuum_kPa": rep.effective_vacuum_kPa,
         "stroke_per_kPa_mm": rep.stroke_per_kPa_mm, "grasp_height_mm": rep.grasp_height_mm,
         "peak_strain_ratio": rep.peak_strain_ratio, "cycles_to_failure": rep.cycles_to_failure,
-        "centre_force_N": {o: mean(o, centre, lambda c: c < 250) for o in ("sphere", "cube", "coin")},
+        "centre_force_N": {o: centre_mean(o) for o in ("sphere", "cube", "coin")},
         "best_pose_force_N": {o: round(max(v[0] for k, v in rep.pose_force_N.items() if k.startswith(o)), 4)
                               for o in ("sphere", "cube", "coin")},
         "failed_fraction": round(float(np.mean([r["failed"] for r in rows])), 4),

@@ -63,6 +63,7 @@ class DirectSolver(LinearSolver):
         self.refine_tol = refine_tol
         self.max_refine = max_refine
         self._single = self.precision in ("single", "auto")
+        self._switch_pending = False  # 'auto' turns to double at the next matrix
         self._pardiso = pardiso.Pardiso(single=self._single) if backend == "pardiso" else None
         self._lu = None
         self.name = f"direct:{backend}" + (":single" if self._single else "")
@@ -75,6 +76,9 @@ class DirectSolver(LinearSolver):
         self.name = "direct:pardiso"
 
     def _setup(self, A: sp.csr_matrix) -> None:
+        if self._switch_pending:
+            self._switch_pending = False
+            self._use_double()
         if self._pardiso is None:
             self._lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
             return
@@ -93,7 +97,8 @@ class DirectSolver(LinearSolver):
             return self._pardiso.solve(b), 0
         cols = b[:, None] if b.ndim == 1 else b
         start = None if x0 is None else (x0[:, None] if x0.ndim == 1 else x0)
-        x, iterations, ok = block_pcg(self.A, cols, self._pardiso.solve, self.refine_tol, 4 * self.max_refine, start)
+        x, iterations, ok = block_pcg(self.A, cols, self._pardiso.solve, self.refine_tol,
+                                    max(4 * self.max_refine, 20), start)
         if self.precision == "auto" and (iterations > self.max_refine or not ok):
-            self._use_double()  # from the next matrix on
+            self._switch_pending = True  # from the next matrix on: this factor still serves this matrix
         return (x[:, 0] if b.ndim == 1 else x), iterations

@@ -114,3 +114,24 @@ def test_output_spring_resists_the_output_and_keeps_gradients_exact() -> None:
     fd = (fast.evaluate(xp, gradients=()).output_displacement_mm
           - fast.evaluate(xm, gradients=()).output_displacement_mm) / (2 * h)
     assert fd == pytest.approx(b.gradients["output_displacement"][k, e], rel=1e-5)
+
+
+def test_auto_precision_keeps_serving_the_current_matrix_after_deciding_to_switch() -> None:
+    import scipy.sparse as sp
+
+    from fem.linsolve import make_solver
+
+    n = 200
+    A = sp.diags([-np.ones(n - 1), 2.0 * np.ones(n) + 1e-3, -np.ones(n - 1)], [-1, 0, 1], format="csr")
+    solver = make_solver(("direct", {"precision": "auto", "max_refine": 1}))
+    if not solver.name.endswith(":single"):
+        pytest.skip("the auto policy applies to PARDISO only")
+    solver.prepare(A)
+    b = np.ones(n)
+    x1, info1 = solver.solve(b)  # needs refinement: decides to turn to double
+    x2, info2 = solver.solve(2 * b)  # the same matrix: still solvable
+    assert info1.converged and info2.converged
+    np.testing.assert_allclose(x2, 2 * x1, rtol=1e-6)
+    solver.prepare(A)
+    x3, info3 = solver.solve(b)
+    assert solver.name == "direct:pardiso" and info3.iterations == 0 and info3.converged

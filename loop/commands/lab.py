@@ -1,0 +1,177 @@
+"""``gripforge lab plan|import|emulate|report``: test plans, log ingest, the virtual lab, grasp reports.
+
+::
+
+    gripforge lab plan DESIGNS... [--objects sphere,cube,coin] [--repeats 10] [--poses all]
+                       [--vacuum-kPa -74] [--durability-cycles 250 | --no-durability] [--designs DIR] [--out FILE]
+    gripforge lab import LOGS... [--store DIR] [--designs DIR]
+    gripforge lab emulate PLAN [--designs DIR] [--out LOG] [--seed S] [--config TOML]
+    gripforge lab report (LOGS... | --store DIR) [--designs DIR] [--out DIR] [--object sphere]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from loop.errors import LoopError
+
+
+def _archive(path: str | None, required: bool = False):
+    from loop.lab.archive import DesignArchive
+
+    if path is None:
+        if required:
+            raise LoopError("--designs DIR: give the folder of run folders (the design archive)")
+        return None
+    return DesignArchive(path)
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    """Write a test plan; prints its id, size and where it went."""
+    from loop.lab.plan import build_plan, write_plan
+
+    ids = []
+    for d in args.designs:
+        p = Path(d)
+        ids.append(p.name if (p / "config.json").is_file() else d)
+    archive = _archive(args.archive)
+    if archive is not None:
+        missing = [d for d in ids if d not in archive]
+        if missing:
+            raise LoopError(f"DESIGNS {missing} are not run folders of --designs {archive.root}")
+    objects = [o.strip() for o in args.objects.split(",") if o.strip()]
+    rows = build_plan(ids, objects, args.repeats, args.poses, args.vacuum_kPa,
+                      None if args.no_durability else args.durability_cycles, args.start_cycle, args.plan_id)
+    out = Path(args.out) if args.out else Path(f"{rows[0]['plan_id']}.csv")
+    write_plan(out, rows)
+    per = len(rows) // len(ids)
+    print(f"plan {rows[0]['plan_id']}: {len(rows)} grasps ({len(ids)} design(s) x {per}; objects "
+          f"{','.join(objects)}, {args.repeats} repeat(s)) -> {out}")
+    return 0
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    """Import logs into a store; prints the one summary. Exit 1 when rows were quarantined."""
+    from loop.lab.store import LogStore
+
+    archive = _archive(args.archive)
+    report = LogStore(args.store).import_files(args.logs, None if archive is None else archive.ids())
+    print(report.summary())
+    return 0 if report.ok else 1
+
+
+def cmd_emulate(args: argparse.Namespace) -> int:
+    """Answer a plan with the virtual lab; writes the log and a summary JSON beside it."""
+    from fem.io import atomic_write_json
+    from loop.lab.plan import read_plan
+    from loop.lab.schema import write_log
+    from loop.lab.virtual import emulate
+    from loop.lab.virtual_config import load_config
+
+    plan = read_plan(args.plan)
+    cfg = load_config(args.config)
+    table, reports = emulate(plan, _archive(args.archive, required=True), cfg, seed=args.seed)
+    plan_path = Path(args.plan)
+    out = Path(args.out) if args.out else plan_path.with_name(plan_path.stem + ".log.parquet")
+    if not out.parent.is_dir():
+        raise LoopError(f"--out {out}: folder {out.parent} does not exist")
+    write_log(out, table)
+    atomic_write_json(out.with_name(out.name + ".summary.json"), {
+        "plan": str(plan_path), "seed": args.seed, "config": cfg.as_dict(),
+        "designs": [{k: v for k, v in r.__dict__.items() if k != "pose_force_N"} for r in reports]})
+    print(f"emulated {table.num_rows} grasps of plan {plan[0]['plan_id']} (seed {args.seed}) -> {out}")
+    for r in reports:
+        rows = [x for x in table.to_pylist() if x["design_id"] == r.design_id]
+        held = sum(not x["failed"] for x in rows)
+        best = max((x["force_N"] for x in rows), default=0.0)
+        print(f"  {r.design_id}: {held}/{len(rows)} held, best {best:.3f} N, vacuum "
+              f"{min(r.vacuum_at_gripper_kPa.values()):.1f} kPa, {r.contact_nodes} contact nodes, "
+              f"cycles to failure {r.cycles_to_failure:.3g}, {r.timings_s['total_s']:.1f} s")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """Write the report figures and report.json."""
+    import pyarrow as pa
+
+    from loop.lab.reports import write_reports
+    from loop.lab.schema import ARROW_SCHEMA, read_log_file, rows_to_table, validate_rows
+    from loop.lab.store import LogStore
+
+    if bool(args.logs) == bool(args.store):
+        raise LoopError("report: give log files or --store DIR (one of the two)")
+    if args.store:
+        table = LogStore(args.store).read()
+    else:
+        tables, bad = [], 0
+        for path in args.logs:
+            raw, cols, first = read_log_file(path)
+            good, rejected = validate_rows(raw, cols, Path(path).name, first)
+            bad += len(rejected)
+            tables.append(rows_to_table(good))
+        table = pa.concat_tables(tables) if tables else ARROW_SCHEMA.empty_table()
+        if bad:
+            print(f"report: {bad} row(s) failed validation and were left out (gripforge lab import shows why)")
+    archive = _archive(args.archive)
+    metrics = None
+    if archive is not None:
+        metrics = {}
+        for d in archive.ids():
+            design = archive.load(d)
+            se, disp = design.metric("strain_energy_mJ"), design.metric("output_displacement_mm")
+            if se is not None and disp is not None:
+                metrics[d] = (se, disp)
+    summary = write_reports(table, args.out, metrics, durability_cycles=args.durability_cycles,
+                            fit_object=args.object)
+    print(f"report of {table.num_rows} grasps, {len(summary['designs'])} design(s) -> {args.out}")
+    if "fit" in summary:
+        print(f"  force vs simulation ({args.object}): R^2 = {summary['fit']['r2']} over {summary['fit']['n']} "
+              f"design(s) (paper 0.192); coefficients {json.dumps(summary['fit']['beta'])}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``lab`` with its sub-commands ``plan``, ``import``, ``emulate`` and ``report``."""
+    lab = subparsers.add_parser("lab", help="grasp test plans, log import, the virtual lab, reports",
+                                description="Grasp tests: plans for a rig, validated log import, the virtual "
+                                            "lab and the paper's grasp figures.")
+    sub = lab.add_subparsers(dest="lab_command", required=True)
+
+    p = sub.add_parser("plan", help="write the paper's grasp protocol (or a smaller plan) for designs")
+    p.add_argument("designs", nargs="+", metavar="DESIGNS", help="design ids (run-folder names) or run folders")
+    p.add_argument("--objects", default="sphere,cube,coin", help="comma list, in test order (default all three)")
+    p.add_argument("--repeats", type=int, default=10, help="grasps per pose (default 10)")
+    p.add_argument("--poses", default="all", help="all | translations | rotations | centre | indices '0,5,25'")
+    p.add_argument("--vacuum-kPa", dest="vacuum_kPa", type=float, default=-74.0, help="vacuum set point (gauge)")
+    p.add_argument("--durability-cycles", type=int, default=250, help="cycle count of the centre retest")
+    p.add_argument("--no-durability", action="store_true", help="leave the durability retest out")
+    p.add_argument("--start-cycle", type=int, default=0, help="the grippers' cycle count before the plan")
+    p.add_argument("--plan-id", help="plan id (default: a digest of the plan)")
+    p.add_argument("--designs", dest="archive", help="design archive to check the ids against")
+    p.add_argument("--out", help="plan file, .csv or .jsonl (default <plan_id>.csv)")
+    p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("import", help="validate grasp logs and append the good rows to the log store")
+    p.add_argument("logs", nargs="+", metavar="LOGS", help="log files (.parquet, .csv, .jsonl)")
+    p.add_argument("--store", default="grasp_logs", help="log store folder (default ./grasp_logs)")
+    p.add_argument("--designs", dest="archive", help="design archive: rows of unknown designs are rejected")
+    p.set_defaults(func=cmd_import)
+
+    p = sub.add_parser("emulate", help="answer a plan with the virtual lab")
+    p.add_argument("plan", metavar="PLAN", help="plan file written by gripforge lab plan")
+    p.add_argument("--designs", dest="archive", default="runs", help="design archive (default ./runs)")
+    p.add_argument("--out", help="log file, .parquet or .csv (default <plan>.log.parquet)")
+    p.add_argument("--seed", type=int, default=0, help="seed of wear scatter and noise (default 0)")
+    p.add_argument("--config", help="TOML with a [virtual_lab] table (see experiments/lab/virtual_lab.toml)")
+    p.set_defaults(func=cmd_emulate)
+
+    p = sub.add_parser("report", help="pose heatmaps, durability and force-versus-simulation figures")
+    p.add_argument("logs", nargs="*", metavar="LOGS", help="log files (or --store)")
+    p.add_argument("--store", help="log store folder")
+    p.add_argument("--designs", dest="archive", help="design archive (SE and D for the linear fit)")
+    p.add_argument("--out", default="lab_report", help="output folder (default ./lab_report)")
+    p.add_argument("--object", default="sphere", help="object of the force-versus-simulation fit")
+    p.add_argument("--durability-cycles", type=int, default=250, help="start cycle of the durability retest")
+    p.set_defaults(func=cmd_report)
