@@ -180,6 +180,7 @@ class Model:
             nodes = Face(face).nodes(g)
             fixed[self.dim * nodes + comps.index(face[0])] = True
         self.free_u = ~fixed
+        self._check_rigid_body_modes(fixed)
         self.f_ext = np.zeros(g.n_dofs)
         for load in s.loads:
             nodes = load.where.nodes(g)
@@ -202,6 +203,32 @@ class Model:
         self.free_p = ~prescribed
         if s.darcy is not None and not self.free_p.any():
             raise FemError("pressure: every node is prescribed, so the Darcy solve has nothing to solve")
+
+    def _check_rigid_body_modes(self, fixed: np.ndarray) -> None:
+        """Refuse supports that leave a rigid-body motion free (K would be singular).
+
+        The rigid-body modes restricted to the fixed dofs (and the output
+        spring's direction, when there is one) must have full rank.
+        """
+        g, s = self.grid, self.scene
+        modes = rigid_body_modes(g.node_coords)
+        rows = [modes[fixed]]
+        if s.output is not None and s.output.spring_N_per_mm > 0:
+            nodes = s.output.where.nodes(g)
+            d = np.asarray(s.output.direction)
+            rows.append(sum(d[c] * modes[self.dim * nodes + c] for c in range(self.dim)))
+        m = np.vstack(rows)
+        scale = np.abs(m).max() if m.size else 1.0
+        sv, vt = (np.linalg.svd(m / scale, full_matrices=True)[1:]) if m.shape[0] else (np.zeros(0), np.eye(m.shape[1]))
+        free = vt[np.concatenate([sv, np.zeros(m.shape[1] - sv.size)]) < 1e-9]
+        if free.shape[0]:
+            names = (["translation x", "translation z", "rotation in x-z"] if self.dim == 2 else
+                     ["translation x", "translation y", "translation z", "rotation about z", "rotation about x",
+                      "rotation about y"])
+            motions = sorted({names[int(np.argmax(np.abs(v)))] for v in free})
+            raise FemError(f"supports: the [[supports]] and symmetry planes leave {free.shape[0]} rigid-body "
+                           f"motion(s) free ({', '.join(motions)}), so the structure can move without strain; "
+                           "fix more components (e.g. components = ['x', 'y', 'z'] on a face)")
 
     def _output_spring(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The output spring ``k n n^T`` per output node (``n`` the output direction), as free-dof triplets."""

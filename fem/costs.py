@@ -107,14 +107,25 @@ class CostFunction:
         delta = self.closing_sign * ev.output_displacement_mm
         return -delta / ev.strain_energy_mJ ** (1.0 / self.n)
 
-    def resolve(self, initial: Evaluation, sealed_loss: float | None) -> CostFunction:
-        """Fill in the automatic ``A``, ``B`` and ``E_id`` from the initial design."""
+    def resolve(self, initial: Evaluation, sealed_loss: float | None,
+                reference_loss: float | None = None) -> CostFunction:
+        """Fill in the automatic ``A``, ``B`` and ``E_id`` from the initial design.
+
+        ``reference_loss`` (the loss of a leaky reference, such as the scene's
+        uniform design) sets the span ``EL_0 - E_id`` when the initial design is
+        already sealed (``EL_0`` at ``E_id``), where the span would vanish.
+        """
+        if self.needs_output and not initial.strain_energy_mJ > 0:
+            raise FemError("cost: at the initial design the strain energy is not positive, so -D/SE^(1/n) is "
+                           "undefined; does the scene load the structure (a non-zero pressure or load)?")
         if not self.needs_energy_loss:
             return self
         e_id = self.E_id if self.E_id is not None else sealed_loss
         if e_id is None:
             raise FemError("cost E_id is 'auto' but no sealed reference loss was given")
         span = initial.energy_loss - e_id
+        if not span > 1e-3 * abs(e_id) and reference_loss is not None:
+            span = reference_loss - e_id
         if not span > 0:
             span = max(abs(initial.energy_loss), 1e-300)
         scale = max(abs(self.unpenalised(initial)), 1e-12)

@@ -270,7 +270,8 @@ def _start_cost(loop: _Loop) -> None:
     if not ev0.converged:
         raise _AnalysisFailedError(ev0, f"the analysis of the initial design failed: {ev0.reason}")
     sealed = model.energy_loss(np.ones_like(loop.x0)) if cost.needs_energy_loss and cost.E_id is None else None
-    loop.cost = cost.resolve(ev0, sealed)
+    reference = model.energy_loss(loop.scene.uniform_design()) if cost.needs_energy_loss else None
+    loop.cost = cost.resolve(ev0, sealed, reference)
     loop.initial_cost = float(loop.cost.value_and_gradient(_with_zero_gradients(ev0, loop.cost))[0])
     magnitude = loop.cost.magnitude(ev0)
     if not (np.isfinite(magnitude) and magnitude > 0):
@@ -322,7 +323,11 @@ def optimize(
         status, reason = _iterate(loop, settings, progress, ckpt, fingerprint, t_start)
         if ckpt is not None:
             loop.save(ckpt, fingerprint, loop.seconds_before + time.perf_counter() - t_start, (status, reason))
-    ev_final, final_cost, _ = loop.evaluate(loop.x)
+    try:
+        ev_final, final_cost, _ = loop.evaluate(loop.x)
+    except FemError as exc:  # the cost itself failed (an overflowing penalty): report, do not raise
+        ev_final, final_cost = loop.model.evaluate(loop.x, gradients=()), float("nan")
+        status, reason = "failed", (reason if status == "failed" else f"final cost: {exc}")
     if status != "failed" and not final_cost < loop.initial_cost:
         status, reason = "failed", (f"no better than its start: cost {final_cost:.6g} vs initial "
                                     f"{loop.initial_cost:.6g} ({reason})")
@@ -342,7 +347,10 @@ def _iterate(loop: _Loop, settings: Settings, progress: bool | Progress, ckpt: P
     try:
         while loop.iteration < settings.max_iter:
             t_it = time.perf_counter()
-            ev, value, grad = loop.evaluate(loop.x)
+            try:
+                ev, value, grad = loop.evaluate(loop.x)
+            except FemError as exc:  # e.g. an exponential penalty that overflows
+                return "failed", f"iteration {loop.iteration}: {exc}"
             if not ev.converged:
                 return "failed", f"iteration {loop.iteration}: {ev.reason}"
             if not (np.isfinite(value) and np.all(np.isfinite(grad))):

@@ -5,7 +5,7 @@ Backends
 ``'direct'``
     Sparse factorisation (MKL PARDISO Cholesky, or SciPy SuperLU where MKL is
     absent). Options: ``backend`` ('auto' | 'pardiso' | 'superlu'), ``tol``
-    (residual check, default 1e-6), ``precision`` ('auto' (default), 'double', 'single'
+    (normwise backward error check, default 1e-10), ``precision`` ('auto' (default), 'double', 'single'
     : a float32 factor refined by CG in float64), ``refine_tol`` (1e-8),
     ``max_refine`` (6).
 ``'amg'``
@@ -29,7 +29,7 @@ from fem.linsolve.direct import DirectSolver
 __all__ = ["AMGSolver", "DirectSolver", "LinearSolver", "SolveInfo", "SolverOption", "make_solver",
            "rigid_body_modes"]
 
-_DIRECT_DEFAULTS = {"backend": "auto", "tol": 1e-6, "precision": "auto", "refine_tol": 1e-8, "max_refine": 6}
+_DIRECT_DEFAULTS = {"backend": "auto", "tol": 1e-10, "precision": "auto", "refine_tol": 1e-8, "max_refine": 6}
 _AMG_DEFAULTS = {"tol": 1e-8, "maxiter": 500, "strength": ("symmetric", {"theta": 0.0}), "reuse": "auto",
                  "rebuild_factor": 1.5, "max_coarse": 1000}
 

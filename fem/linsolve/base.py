@@ -113,6 +113,10 @@ class LinearSolver(ABC):
     @abstractmethod
     def _solve(self, b: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, int]: ...
 
+    def _accuracy(self, x: np.ndarray, b: np.ndarray) -> tuple[float, str]:
+        """The measure compared with ``tol`` and its name: here the relative residual."""
+        return relative_residual(self.A, x, b), "relative residual"
+
     def solve(self, b: np.ndarray, x0: np.ndarray | None = None) -> tuple[np.ndarray, SolveInfo]:
         if self.A is None:
             raise RuntimeError("prepare(A) must be called before solve(b)")
@@ -125,8 +129,9 @@ class LinearSolver(ABC):
         if not np.all(np.isfinite(x)):
             return x, self._info(iterations, np.inf, seconds, False, "solution is not finite")
         res = relative_residual(self.A, x, b)
-        ok = res <= self.tol
-        reason = "" if ok else f"relative residual {res:.3e} above tolerance {self.tol:.1e}"
+        measure, what = self._accuracy(x, b)
+        ok = measure <= self.tol
+        reason = "" if ok else f"{what} {measure:.3e} above tolerance {self.tol:.1e}"
         return x, self._info(iterations, res, seconds, ok, reason)
 
     def _info(self, iterations: int, res: float, seconds: float, ok: bool, reason: str) -> SolveInfo:

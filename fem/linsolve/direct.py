@@ -35,8 +35,11 @@ class DirectSolver(LinearSolver):
     backend : {'auto', 'pardiso', 'superlu'}
         ``'auto'`` takes PARDISO where MKL is installed (x86_64), else SuperLU.
     tol : float
-        Relative residual a solve must reach to count as converged (checked
-        after every solve; a singular or badly conditioned system fails it).
+        Normwise backward error a solve must reach to count as converged,
+        ``||A x - b|| / (||A||_inf ||x|| + ||b||)`` (checked after every solve).
+        A sound factorisation gives ~1e-16 however badly conditioned the
+        system (a crisp design with a floating island), where the relative
+        residual can exceed 1e-6; a broken factor gives ~1.
     precision : {'double', 'single', 'auto'}
         Factor precision (see the module docstring); SuperLU is always double.
     refine_tol : float
@@ -47,7 +50,7 @@ class DirectSolver(LinearSolver):
 
     name = "direct"
 
-    def __init__(self, backend: str = "auto", tol: float = 1e-6, precision: str = "auto",
+    def __init__(self, backend: str = "auto", tol: float = 1e-10, precision: str = "auto",
                  refine_tol: float = 1e-8, max_refine: int = 6) -> None:
         super().__init__(tol)
         if precision not in ("double", "single", "auto"):
@@ -64,9 +67,18 @@ class DirectSolver(LinearSolver):
         self.max_refine = max_refine
         self._single = self.precision in ("single", "auto")
         self._switch_pending = False  # 'auto' turns to double at the next matrix
+        self._norm_a: float | None = None
         self._pardiso = pardiso.Pardiso(single=self._single) if backend == "pardiso" else None
         self._lu = None
         self.name = f"direct:{backend}" + (":single" if self._single else "")
+
+    def _accuracy(self, x: np.ndarray, b: np.ndarray) -> tuple[float, str]:
+        r = self.A @ x - b
+        if self._norm_a is None:
+            self._norm_a = float(np.max(np.asarray(abs(self.A).sum(axis=1)).ravel()))
+        den = self._norm_a * np.abs(x).max(axis=0) + np.abs(b).max(axis=0)
+        den = np.where(den > 0, den, 1.0)
+        return float(np.max(np.abs(r).max(axis=0) / den)), "backward error"
 
     def _use_double(self) -> None:
         if self._pardiso is not None:
@@ -76,6 +88,7 @@ class DirectSolver(LinearSolver):
         self.name = "direct:pardiso"
 
     def _setup(self, A: sp.csr_matrix) -> None:
+        self._norm_a = None
         if self._switch_pending:
             self._switch_pending = False
             self._use_double()
@@ -84,7 +97,10 @@ class DirectSolver(LinearSolver):
             return
         try:
             self._pardiso.factor(A)
-        except FemError:
+        except FemError as exc:
+            if self._single and self.precision == "single":
+                raise FemError(f"{exc}. The float32 factor broke down on this badly conditioned (but valid) system: "
+                               "use solver precision 'auto' (falls back to double) or 'double'") from None
             if not (self._single and self.precision == "auto"):
                 raise
             self._use_double()
