@@ -112,7 +112,7 @@ def cmd_optimize(args: argparse.Namespace) -> int:
 
 #: Modules of :mod:`loop.commands` whose ``register(subparsers)`` adds more sub-commands.
 COMMAND_MODULES: tuple[str, ...] = ("loop.commands.export", "loop.commands.baseline", "loop.commands.surrogate",
-                                      "loop.commands.lab")
+                                      "loop.commands.lab", "loop.commands.campaign")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,549 @@
+"""The closed loop: rounds of Optuna trials, promotion, a lab batch, import and retraining.
+
+One round ``k``:
+
+1. **Scorer.** The registry's current surrogate (or, before one exists, the
+   prior of :mod:`loop.campaign.acquisition`) is fixed for the round and
+   recorded (``rounds.json``), so a resumed round scores as it began.
+2. **Study.** Round ``k`` has its own study ``<name>/r<kk>`` whose objective
+   is that scorer. From round 2 on it is seeded once with every finished trial
+   of the earlier rounds, re-scored by the new scorer from their run folders
+   (no TO is repeated; ``origin = 'seeded'``), so that the sampler learns from
+   all the work so far on one consistent scale.
+3. **Trials.** Until ``trials_per_round`` trials of the round are finished:
+   ask, draw the genome (:func:`loop.campaign.space.suggest_design`), run TO at
+   the screening level (open loop: the full level) into the design's run folder
+   (:func:`loop.campaign.evaluate.run_design`, reused when finished), score,
+   tell. Every trial keeps as user attributes its genome (JSON), fidelity,
+   design id, run folder, TO result, scores, round, worker and, where it
+   applies, ``fail_reason``, ``final`` and ``retry_of``. A TO the optimiser
+   rejects, or a design whose TO failed, is a failed trial with ``final = True``
+   (it counts as done and is not re-asked).
+4. **Promotion.** The best ``promote`` trials (Pareto rank, then the first
+   objective) are optimised again at the full level and scored; each becomes a
+   trial of ``<name>/full`` (``origin = 'promoted'``).
+5. **Batch.** ``designs_per_round`` promoted designs, not tested before, by
+   greedy max-min distance (:mod:`loop.campaign.selection`).
+6. **Lab, import, retrain** (:mod:`loop.campaign.labround`,
+   :func:`surrogate.workflow.retrain` on the campaign's store and archive).
+
+Resume: trials found RUNNING whose worker is gone (its process died, or an
+earlier session of this process raised) are told FAIL with ``fail_reason``
+and ``final = False``, and their parameters are enqueued again
+(``retry_of``); the re-asked trial lands in the same run folder and resumes
+its checkpoint. A ``KeyboardInterrupt`` does the same at once. Steps 4-6 run
+under the campaign lock and record their results before the round's status
+moves on (:mod:`loop.campaign.state`), so no finished step is repeated and a
+lab round once imported is not imported again. Several workers on one
+machine may run ``campaign run`` at once: trials are shared through the
+storage; steps 4-6 are done by whichever worker holds the lock.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import socket
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from loop.campaign.config import CampaignConfig
+from loop.campaign.state import CampaignPaths, check_config
+from loop.errors import LoopError
+
+__all__ = ["Campaign", "CampaignResult", "run_campaign"]
+
+#: Consecutive trial errors (exceptions, not failed TO) after which the campaign stops: a bug, not a design.
+MAX_CONSECUTIVE_ERRORS = 3
+#: A RUNNING trial without a worker attribute is stale only after this long (s).
+UNCLAIMED_GRACE_S = 60.0
+
+
+@dataclass
+class CampaignResult:
+    """What :func:`run_campaign` ended with."""
+
+    config: CampaignConfig
+    rounds_done: int
+    waiting: bool
+    message: str
+
+
+def run_campaign(cfg: CampaignConfig, log: Callable[[str], None] | None = print, poll_s: float = 2.0
+                 ) -> CampaignResult:
+    """Run or resume a campaign until its last round is done (or a rig round waits for logs)."""
+    return Campaign(cfg, log, poll_s).run()
+
+
+def _trial_states() -> Any:
+    from optuna.trial import TrialState
+
+    return TrialState
+
+
+class Campaign:
+    """One worker of a campaign.
+
+    Parameters
+    ----------
+    cfg : CampaignConfig
+    log : callable, optional
+        Receives one line per event; None is silent.
+    poll_s : float
+        Sleep between checks while other workers finish the round's trials.
+    """
+
+    def __init__(self, cfg: CampaignConfig, log: Callable[[str], None] | None = print, poll_s: float = 2.0) -> None:
+        import psutil
+
+        self.cfg = cfg
+        self.paths = CampaignPaths(cfg.campaign_dir)
+        self.say = log or (lambda _line: None)
+        self.poll_s = poll_s
+        self.session = uuid.uuid4().hex
+        self.worker = {"host": socket.gethostname(), "pid": os.getpid(),
+                       "started": psutil.Process().create_time(), "session": self.session}
+        self._storage: Any = None
+        self._errors = 0
+
+    @property
+    def storage(self) -> Any:
+        if self._storage is None:
+            from loop.campaign.storage import open_storage
+
+            self._storage = open_storage(self.cfg.storage_spec())
+        return self._storage
+
+    @property
+    def objectives(self) -> tuple:
+        return self.cfg.acquisition.objectives
+
+    # --- the campaign --------------------------------------------------------------------
+    def start(self) -> None:
+        """Create the campaign folder and record the config, or check that it matches the recorded one."""
+        from fem.io import atomic_write_json
+        from loop.baseline import _provenance
+
+        with self.paths.locked():
+            self.paths.create()
+            resolved = self.cfg.as_dict()
+            if self.paths.exists():
+                check_config(self.paths.read_config()["config"], resolved)
+            else:
+                now = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+                atomic_write_json(self.paths.config_file, {"config": resolved, "created": now, **_provenance()})
+
+    def run(self) -> CampaignResult:
+        """Every round not done yet, in order."""
+        self.start()
+        cfg = self.cfg
+        for k in range(1, cfg.rounds + 1):
+            if self.paths.round(k)["status"] == "done":
+                continue
+            self.say(f"{cfg.name}: round {k}/{cfg.rounds}")
+            if not self.run_round(k):
+                msg = (f"{cfg.name}: round {k} waits for its lab logs; put them in the inbox and run "
+                       f"gripforge campaign run {cfg.source} again")
+                self.say(msg)
+                return CampaignResult(cfg, k - 1, True, msg)
+        msg = f"{cfg.name}: {cfg.rounds} round(s) done; campaign folder {self.paths.root}"
+        self.say(msg)
+        return CampaignResult(cfg, cfg.rounds, False, msg)
+
+    def run_round(self, k: int) -> bool:
+        """Round ``k``; False when it stopped to wait for lab logs."""
+        scorer = self.round_scorer(k)
+        study = self.round_study(k)
+        if k > 1:
+            self.seed_study(k, study, scorer)
+        self.run_trials(k, study, scorer)
+        with self.paths.locked():
+            rec = self.paths.round(k)
+            if rec["status"] == "trials":
+                rec = self.promote(k, study, scorer)
+            if rec["status"] == "promoted":
+                rec = self.select(k, rec)
+            if rec["status"] == "selected":
+                rec = self.lab(k, rec)
+                if rec is None:
+                    return False
+            if rec["status"] == "tested":
+                rec = self.import_round(k, rec)
+            if rec["status"] == "imported":
+                rec = self.retrain(k)
+        return True
+
+    # --- scorer and study ------------------------------------------------------------------
+    def round_scorer(self, k: int) -> Any:
+        """The scorer of round ``k`` (decided once and recorded)."""
+        from loop.campaign.acquisition import PriorScorer, SurrogateScorer, measured_values
+
+        cfg = self.cfg
+        with self.paths.locked():
+            info = self.paths.round(k).get("scorer")
+            if info is None:
+                version = None
+                if cfg.surrogate.enabled and (self.paths.registry / "current.json").is_file():
+                    from surrogate.registry import Registry
+
+                    version = Registry(self.paths.registry).current()
+                info = {"kind": "surrogate", "version": version} if version else \
+                    {"kind": "prior", "prior": cfg.acquisition.prior}
+                self.paths.update_round(k, scorer=info)
+        if info["kind"] == "prior":
+            return PriorScorer(cfg.acquisition)
+        measured = measured_values(self.paths.store, self.objectives, cfg.lab.durability_cycles)
+        best = {o.name: max((v[o.name] for v in measured.values() if o.name in v), default=0.0)
+                for o in self.objectives}
+        return SurrogateScorer(self.paths.registry, info["version"], cfg.acquisition, cfg.lab, best)
+
+    def round_study(self, k: int) -> Any:
+        """The study of round ``k`` with a sampler seeded by (seed, round, trials so far[, pid])."""
+        from loop.campaign.storage import make_sampler, open_study, round_study_name, sampler_seed
+
+        cfg = self.cfg
+        study = open_study(self.storage, round_study_name(cfg.name, k), len(self.objectives))
+        trials = study.get_trials(deepcopy=False)
+        others = any(t.state == _trial_states().RUNNING and self._alive(t) for t in trials)
+        key = (k, len(trials), os.getpid() if others else 0)
+        study.sampler = make_sampler(cfg.sampler.kind, cfg.sampler.options, sampler_seed(cfg.seed, *key))
+        return study
+
+    def seed_study(self, k: int, study: Any, scorer: Any) -> None:
+        """Add the earlier rounds' finished trials to round ``k``'s study, re-scored (once)."""
+        import optuna
+
+        from loop.campaign.storage import round_study_name
+
+        TS = _trial_states()
+        with self.paths.locked():
+            if self.paths.round(k).get("seeded") is not None:
+                return
+            have = {t.user_attrs.get("source") for t in study.get_trials(deepcopy=False)
+                    if t.user_attrs.get("origin") == "seeded"}
+            past = []
+            for j in range(1, k):
+                old = optuna.load_study(study_name=round_study_name(self.cfg.name, j), storage=self.storage)
+                past += [(j, t) for t in old.get_trials(deepcopy=False, states=(TS.COMPLETE,))
+                         if t.user_attrs.get("origin") == "asked"]
+            past = [(j, t) for j, t in past if f"r{j:02d}#{t.number}" not in have]
+            scores = scorer.score([self.paths.root / t.user_attrs["run_dir"] for _, t in past])
+            keep = ("genome", "fidelity", "design_id", "run_dir", "to", "round")
+            for (j, t), sc in zip(past, scores, strict=True):
+                attrs = {a: t.user_attrs[a] for a in keep if a in t.user_attrs}
+                study.add_trial(optuna.trial.create_trial(
+                    params=t.params, distributions=t.distributions, values=list(sc.values),
+                    user_attrs={**attrs, "origin": "seeded", "source": f"r{j:02d}#{t.number}",
+                                "scores": sc.as_dict(self.objectives)}))
+            self.paths.update_round(k, seeded=len(past) + len(have - {None}))
+            if past:
+                self.say(f"  round {k}: seeded its study with {len(past)} earlier trial(s), re-scored by "
+                         f"{scorer.label}")
+
+    # --- trials -----------------------------------------------------------------------------
+    def _alive(self, t: Any) -> bool:
+        """Whether the worker of a RUNNING trial may still be at it."""
+        import psutil
+
+        w = t.user_attrs.get("worker")
+        if not isinstance(w, dict):
+            start = t.datetime_start or _dt.datetime.now()
+            return (_dt.datetime.now() - start).total_seconds() < UNCLAIMED_GRACE_S
+        if w.get("session") == self.session:
+            return True
+        if w.get("host") != self.worker["host"]:
+            return True  # another machine's worker: nothing to check it by
+        if w.get("pid") == os.getpid():
+            return False  # an earlier session of this very process
+        try:
+            return abs(psutil.Process(int(w["pid"])).create_time() - float(w["started"])) < 1.0
+        except (psutil.Error, KeyError, TypeError, ValueError):
+            return False
+
+    def _fail(self, study: Any, trial_id: int, number: int, reason: str, final: bool, **attrs: Any) -> None:
+        import optuna
+
+        t = optuna.trial.Trial(study, trial_id)
+        for key, value in {"fail_reason": reason, "final": final, **attrs}.items():
+            t.set_user_attr(key, value)
+        study.tell(number, state=_trial_states().FAIL)
+
+    def _requeue(self, k: int, study: Any, frozen: Any) -> None:
+        study.enqueue_trial(dict(frozen.params), user_attrs={"origin": "asked", "round": k,
+                                                             "retry_of": frozen.number})
+
+    def recover_stale(self, k: int, study: Any) -> int:
+        """Fail and re-ask trials whose worker is gone; returns how many."""
+        TS = _trial_states()
+        n = 0
+        with self.paths.locked():
+            for t in study.get_trials(deepcopy=False, states=(TS.RUNNING,)):
+                if self._alive(t):
+                    continue
+                w = t.user_attrs.get("worker") or {}
+                reason = (f"interrupted: worker pid {w.get('pid')} on {w.get('host')} stopped while the trial was "
+                          f"running; found at {_dt.datetime.now(_dt.UTC).isoformat(timespec='seconds')} and re-asked")
+                try:
+                    self._fail(study, t._trial_id, t.number, reason, final=False)
+                except (RuntimeError, ValueError):  # finished meanwhile
+                    continue
+                self._requeue(k, study, t)
+                n += 1
+                self.say(f"  round {k}: trial {t.number} was interrupted; marked failed and re-asked")
+        return n
+
+    def run_trials(self, k: int, study: Any, scorer: Any) -> None:
+        """Ask and evaluate until round ``k`` has ``trials_per_round`` finished trials."""
+        TS = _trial_states()
+        target = self.cfg.trials_per_round
+        while True:
+            self.recover_stale(k, study)
+            trials = study.get_trials(deepcopy=False)
+            asked = [t for t in trials if t.user_attrs.get("origin") == "asked" and not t.user_attrs.get("surplus")]
+            done = [t for t in asked if t.state == TS.COMPLETE or (t.state == TS.FAIL and t.user_attrs.get("final"))]
+            if len(done) >= target:
+                return
+            running = [t for t in asked if t.state == TS.RUNNING]
+            waiting = [t for t in trials if t.state == TS.WAITING]
+            if waiting or len(done) + len(running) < target:
+                self.evaluate_trial(k, study, scorer, target)
+            else:
+                time.sleep(self.poll_s)
+
+    def evaluate_trial(self, k: int, study: Any, scorer: Any, target: int) -> None:
+        """Ask one trial, run its design at the screening level (open loop: full), score it, tell."""
+        from loop.campaign.evaluate import design_id, run_design
+        from loop.campaign.space import suggest_design
+
+        TS = _trial_states()
+        cfg = self.cfg
+        trial = study.ask()
+        trial.set_user_attr("worker", self.worker)
+        attrs = trial.user_attrs
+        if "origin" not in attrs:
+            trial.set_user_attr("origin", "asked")
+            trial.set_user_attr("round", k)
+        if "retry_of" not in attrs:
+            before = [t for t in study.get_trials(deepcopy=False)
+                      if t.number < trial.number and t.user_attrs.get("origin") == "asked"
+                      and not t.user_attrs.get("surplus")
+                      and (t.state != TS.FAIL or t.user_attrs.get("final"))]
+            if len(before) >= target:  # another worker asked the last one first
+                self._fail(study, trial._trial_id, trial.number, "surplus: the round had its trials", final=True,
+                           surplus=True)
+                return
+        try:
+            design = suggest_design(trial, cfg.space)
+            fid = cfg.full if cfg.open_loop else cfg.screening
+            did = design_id(fid, trial.params)
+            run_dir = self.paths.run_dir(did)
+            for key, value in {"genome": design.genome.to_json(), "fidelity": fid.name, "design_id": did,
+                               "run_dir": self.paths.relative(run_dir), "layers": design.genome.n_layers}.items():
+                trial.set_user_attr(key, value)
+            origin = {"campaign": cfg.name, "round": k, "study": study.study_name, "trial": trial.number}
+            outcome = run_design(fid, design, run_dir, origin)
+            trial.set_user_attr("to", {"status": outcome.status, "reason": outcome.reason, "reused": outcome.reused,
+                                       **outcome.metrics})
+            if not outcome.ok:
+                self._fail(study, trial._trial_id, trial.number, f"TO failed: {outcome.reason}", final=True)
+                self.say(f"  trial {trial.number}: {did} TO failed ({outcome.reason})")
+                self._errors = 0
+                return
+            scores = scorer.score([run_dir])[0]
+            trial.set_user_attr("scores", scores.as_dict(self.objectives))
+            study.tell(trial, list(scores.values))
+            self._errors = 0
+            word = "reused" if outcome.reused else f"{outcome.status} in {outcome.seconds:.1f} s"
+            vals = ", ".join(f"{v:.4g}" for v in scores.values)
+            self.say(f"  trial {trial.number}: {did} ({design.genome.n_layers} layer(s)) {word}; "
+                     f"{scorer.label} = {vals}")
+        except KeyboardInterrupt:
+            self._fail(study, trial._trial_id, trial.number, "interrupted (KeyboardInterrupt); re-asked", final=False)
+            self._requeue(k, study, _frozen(study, trial.number))
+            raise
+        except Exception as exc:  # a design the optimiser or the scorer rejects is a failed trial, not a crash
+            self._errors += 1
+            message = f"{type(exc).__name__}: {exc}"
+            self._fail(study, trial._trial_id, trial.number, message, final=True)
+            self.say(f"  trial {trial.number}: failed ({message})")
+            if self._errors >= MAX_CONSECUTIVE_ERRORS:
+                raise LoopError(f"{cfg.name}: {self._errors} trials in a row raised an error, the last: {message}"
+                                ) from exc
+
+    # --- promotion and batch -------------------------------------------------------------
+    def _finished_asked(self, study: Any) -> list:
+        TS = _trial_states()
+        return [t for t in study.get_trials(deepcopy=False, states=(TS.COMPLETE,))
+                if t.user_attrs.get("origin") == "asked"]
+
+    def promote(self, k: int, study: Any, scorer: Any) -> dict:
+        """Optimise the round's best trials at the full level (or reuse their folders on one level)."""
+        import optuna
+
+        from loop.campaign.evaluate import design_id, run_design
+        from loop.campaign.selection import rank
+        from loop.campaign.space import design_from_params
+        from loop.campaign.storage import full_study_name, open_study
+
+        cfg = self.cfg
+        trials = self._finished_asked(study)
+        top = [trials[i] for i in rank([t.values for t in trials])[:cfg.promote]]
+        full_study = open_study(self.storage, full_study_name(cfg.name), len(self.objectives)) \
+            if cfg.two_levels else None
+        have = set() if full_study is None else {t.user_attrs.get("source")
+                                                 for t in full_study.get_trials(deepcopy=False)}
+        entries = []
+        for t in top:
+            source = f"r{k:02d}#{t.number}"
+            entry = {"trial": t.number, "screening_values": list(t.values), "layers": t.user_attrs.get("layers")}
+            if t.user_attrs.get("fidelity") == "full" or not cfg.two_levels:
+                entry.update(design_id=t.user_attrs["design_id"], run_dir=t.user_attrs["run_dir"],
+                             status=t.user_attrs["to"]["status"], values=list(t.values),
+                             scores=t.user_attrs.get("scores"))
+                entries.append(entry)
+                continue
+            did = design_id(cfg.full, t.params)
+            run_dir = self.paths.run_dir(did)
+            origin = {"campaign": cfg.name, "round": k, "study": full_study_name(cfg.name), "source": source}
+            outcome = run_design(cfg.full, design_from_params(t.params), run_dir, origin)
+            entry.update(design_id=did, run_dir=self.paths.relative(run_dir), status=outcome.status,
+                         reason=outcome.reason)
+            attrs = {"origin": "promoted", "round": k, "source": source, "fidelity": "full", "design_id": did,
+                     "run_dir": self.paths.relative(run_dir), "genome": t.user_attrs.get("genome"),
+                     "layers": t.user_attrs.get("layers"),
+                     "to": {"status": outcome.status, "reason": outcome.reason, **outcome.metrics}}
+            if outcome.ok:
+                sc = scorer.score([run_dir])[0]
+                entry.update(values=list(sc.values), scores=sc.as_dict(self.objectives))
+                attrs["scores"] = entry["scores"]
+                trial = optuna.trial.create_trial(params=t.params, distributions=t.distributions,
+                                                  values=list(sc.values), user_attrs=attrs)
+            else:
+                trial = optuna.trial.create_trial(state=_trial_states().FAIL, params=t.params,
+                                                  distributions=t.distributions,
+                                                  user_attrs={**attrs, "fail_reason": f"TO failed: {outcome.reason}",
+                                                              "final": True})
+            if source not in have:
+                full_study.add_trial(trial)
+            word = "reused" if outcome.reused else f"{outcome.status} in {outcome.seconds:.1f} s"
+            self.say(f"  promoted trial {t.number} -> {did} at the full level: {word}")
+            entries.append(entry)
+        return self.paths.update_round(k, promoted=entries, status="promoted")
+
+    def _tested(self) -> set[str]:
+        out: set[str] = set()
+        for rec in self.paths.read_rounds():
+            out.update(rec.get("batch") or [])
+        return out
+
+    def select(self, k: int, rec: dict) -> dict:
+        """Choose the round's lab batch among its promoted designs."""
+        from loop.campaign.selection import rank, select_batch
+
+        tested = self._tested() - set(rec.get("batch") or [])
+        cands = [e for e in rec["promoted"] if e["status"] != "failed" and e.get("values") is not None
+                 and e["design_id"] not in tested]
+        order = rank([e["values"] for e in cands])
+        idx = select_batch([self.paths.root / e["run_dir"] for e in cands], order, self.cfg.designs_per_round,
+                           self.cfg.diversity)
+        batch = [cands[i]["design_id"] for i in idx]
+        self.say(f"  round {k}: lab batch {batch}")
+        return self.paths.update_round(k, batch=batch, status="selected")
+
+    # --- lab, import, retrain ----------------------------------------------------------------
+    def lab(self, k: int, rec: dict) -> dict | None:
+        """Write the plan and get the logs (virtual lab, or the rig's inbox); None while waiting."""
+        from loop.campaign.labround import find_logs, write_round_plan
+
+        if not rec["batch"]:
+            self.say(f"  round {k}: no design to test (every promoted design failed or was tested before)")
+            return self.paths.update_round(k, logs=[], status="tested")
+        if not rec.get("plan"):
+            plan = write_round_plan(self.cfg, self.paths, k, rec["batch"])
+            rec = self.paths.update_round(k, plan=self.paths.relative(plan))
+            if self.cfg.lab.backend == "rig":
+                self.say(f"  round {k}: plan written to {plan}")
+        logs = find_logs(self.cfg, self.paths, k, self.say)
+        if not logs:
+            return None
+        return self.paths.update_round(k, logs=[self.paths.relative(p) for p in logs], status="tested")
+
+    def import_round(self, k: int, rec: dict) -> dict:
+        """Import the round's logs into the store (files already there are skipped) and record the measurements."""
+        from loop.campaign.acquisition import measured_values
+        from loop.campaign.labround import import_logs
+
+        logs = [self.paths.root / p for p in rec.get("logs") or []]
+        report = import_logs(self.paths, logs) if logs else {"added": 0, "quarantined": 0}
+        if report.get("quarantined"):
+            self.say(f"  round {k}: {report['quarantined']} log row(s) quarantined -> {report['quarantine_file']}")
+        measured = measured_values(self.paths.store, self.objectives, self.cfg.lab.durability_cycles,
+                                   rec.get("batch") or [])
+        first = self.objectives[0].name
+        best = max((v.get(first, float("-inf")) for v in measured.values()), default=None)
+        self.say(f"  round {k}: imported {report['added']} grasp(s); best measured {first} "
+                 f"{'-' if best is None else f'{best:.4g} N'}")
+        return self.paths.update_round(k, **{"import": report, "measured": measured, "status": "imported"})
+
+    def retrain(self, k: int) -> dict:
+        """Retrain the surrogate on every log so far (skipped in the open loop, or with under three designs)."""
+        cfg = self.cfg
+        info: dict[str, Any]
+        if not cfg.surrogate.enabled:
+            info = {"skipped": "open loop: no surrogate"}
+        else:
+            info = self._retrain(k)
+        if "version" in info:
+            self.say(f"  round {k}: surrogate {info['version']} ({'promoted' if info.get('promoted') else 'kept'});"
+                     f" current {info.get('current')}")
+        elif "error" in info:
+            self.say(f"  round {k}: surrogate not retrained: {info['error']}")
+        return self.paths.update_round(k, surrogate=info, status="done")
+
+    def _retrain(self, k: int) -> dict:
+        import hashlib
+
+        from loop.lab.store import LogStore
+        from surrogate.errors import SurrogateError
+        from surrogate.registry import Registry
+        from surrogate.workflow import retrain
+
+        cfg = self.cfg
+        store = LogStore(self.paths.store)
+        parts = store.parts()
+        designs = {r["design_id"] for r in store.read().select(["design_id"]).to_pylist()}
+        if len(designs) < 3:  # design-grouped cross-validation trains on all designs but one fold's
+            return {"skipped": f"{len(designs)} tested design(s); retraining needs three or more"}
+        shas = {hashlib.sha256(p.read_bytes()).hexdigest() for p in parts}
+        reg = Registry(self.paths.registry, create=True)
+        versions = reg.versions()
+        if versions:  # trained on exactly these logs already (a retrain that finished before a kill)
+            card = reg.card(versions[-1])
+            if {f["sha256"] for f in (card.get("data") or {}).get("log_files", [])} == shas:
+                return {"version": versions[-1], "current": reg.current(), "reused": True,
+                        "promoted": reg.current() == versions[-1]}
+        sc = cfg.surrogate
+        try:
+            out = retrain([self.paths.store], self.paths.designs, self.paths.registry, kind=sc.kind,
+                          params=sc.params, n_folds=min(sc.folds, len(designs)), seed=cfg.seed + k, split="design",
+                          metric=sc.metric, min_gain=sc.min_gain)
+        except SurrogateError as exc:
+            return {"error": str(exc)}
+        return {"version": out["version"], "promoted": out["promoted"], "reason": out["reason"],
+                "current": Registry(self.paths.registry).current(), "report": self.paths.relative(out["report"])}
+
+
+def _frozen(study: Any, number: int) -> Any:
+    return next(t for t in study.get_trials(deepcopy=False) if t.number == number)
+
+
+def campaign_folder(path: str | Path) -> CampaignPaths:
+    """The :class:`CampaignPaths` of an existing campaign folder."""
+    paths = CampaignPaths(path)
+    if not paths.exists():
+        raise LoopError(f"{path}: not a campaign folder (no campaign.json); start it with gripforge campaign run")
+    return paths
