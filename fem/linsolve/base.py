@@ -76,9 +76,9 @@ def check_kwargs(kwargs: dict, allowed: dict, field: str) -> dict:
     return out
 
 
-def relative_residual(A: sp.spmatrix, x: np.ndarray, b: np.ndarray) -> float:
+def relative_residual(A: sp.spmatrix, x: np.ndarray, b: np.ndarray, r: np.ndarray | None = None) -> float:
     """``max_j ||A x_j - b_j|| / ||b_j||`` (a zero right-hand side counts its absolute residual)."""
-    r = A @ x - b
+    r = A @ x - b if r is None else r
     nb = np.linalg.norm(b, axis=0)
     nr = np.linalg.norm(r, axis=0)
     rel = np.where(nb > 0, nr / np.where(nb > 0, nb, 1.0), nr)
@@ -113,9 +113,9 @@ class LinearSolver(ABC):
     @abstractmethod
     def _solve(self, b: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, int]: ...
 
-    def _accuracy(self, x: np.ndarray, b: np.ndarray) -> tuple[float, str]:
-        """The measure compared with ``tol`` and its name: here the relative residual."""
-        return relative_residual(self.A, x, b), "relative residual"
+    def _accuracy(self, x: np.ndarray, b: np.ndarray, r: np.ndarray) -> tuple[float, str]:
+        """The measure compared with ``tol`` and its name (``r = A x - b``): here the relative residual."""
+        return relative_residual(self.A, x, b, r), "relative residual"
 
     def solve(self, b: np.ndarray, x0: np.ndarray | None = None) -> tuple[np.ndarray, SolveInfo]:
         if self.A is None:
@@ -128,8 +128,9 @@ class LinearSolver(ABC):
         seconds = time.perf_counter() - t0
         if not np.all(np.isfinite(x)):
             return x, self._info(iterations, np.inf, seconds, False, "solution is not finite")
-        res = relative_residual(self.A, x, b)
-        measure, what = self._accuracy(x, b)
+        r = self.A @ x - b
+        res = relative_residual(self.A, x, b, r)
+        measure, what = self._accuracy(x, b, r)
         ok = measure <= self.tol
         reason = "" if ok else f"{what} {measure:.3e} above tolerance {self.tol:.1e}"
         return x, self._info(iterations, res, seconds, ok, reason)

@@ -72,10 +72,12 @@ class DirectSolver(LinearSolver):
         self._lu = None
         self.name = f"direct:{backend}" + (":single" if self._single else "")
 
-    def _accuracy(self, x: np.ndarray, b: np.ndarray) -> tuple[float, str]:
-        r = self.A @ x - b
-        if self._norm_a is None:
-            self._norm_a = float(np.max(np.asarray(abs(self.A).sum(axis=1)).ravel()))
+    def _accuracy(self, x: np.ndarray, b: np.ndarray, r: np.ndarray) -> tuple[float, str]:
+        if self._norm_a is None:  # ||A||_inf, the largest absolute row sum
+            A = self.A
+            nonempty = np.diff(A.indptr) > 0
+            sums = np.add.reduceat(np.abs(A.data), A.indptr[:-1][nonempty]) if A.nnz else np.zeros(1)
+            self._norm_a = float(sums.max())
         den = self._norm_a * np.abs(x).max(axis=0) + np.abs(b).max(axis=0)
         den = np.where(den > 0, den, 1.0)
         return float(np.max(np.abs(r).max(axis=0) / den)), "backward error"
