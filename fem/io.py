@@ -159,6 +159,22 @@ def atomic_write_with(path: PathLike, write: Callable[[Path], None]) -> Path:
     return path
 
 
+def read_npz_array(path: PathLike, key: str, what: str) -> np.ndarray:
+    """One float array of an ``.npz`` file; a missing file, key or unreadable file is a :class:`FemError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise FemError(f"{what} {path}: no such file; give a .npz written by gripforge")
+    try:
+        with np.load(path) as data:
+            if key not in data:
+                raise FemError(f"{what} {path}: no array {key!r} inside (keys: {sorted(data.files)})")
+            return np.array(data[key], dtype=float)
+    except (OSError, ValueError) as exc:
+        if isinstance(exc, FemError):
+            raise
+        raise FemError(f"{what} {path}: not a readable .npz file ({exc})") from None
+
+
 def read_toml(path: PathLike, what: str) -> dict:
     """Parse a TOML file; a missing or malformed file is a :class:`FemError` naming ``what``."""
     path = Path(path)

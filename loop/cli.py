@@ -23,22 +23,14 @@ from surrogate.errors import SurrogateError
 USER_ERRORS: tuple[type[Exception], ...] = (FemError, LoopError, SurrogateError)
 
 
-def load_design_file(path: str | Path, n_materials: int) -> np.ndarray:
+def load_design_file(path: str | Path, n_materials: int, option: str = "--design") -> np.ndarray:
     """Read the design variables of a ``design.npz`` (key ``x``, shape ``(m, ...)``)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FemError(f"--design {path}: no such file; give a design.npz written by gripforge")
-    try:
-        with np.load(path) as data:
-            if "x" not in data:
-                raise FemError(f"--design {path}: no array 'x' inside (keys: {sorted(data.files)})")
-            x = np.array(data["x"], dtype=float)
-    except (OSError, ValueError) as exc:
-        if isinstance(exc, FemError):
-            raise
-        raise FemError(f"--design {path}: not a readable .npz file ({exc})") from None
-    if x.shape[0] != n_materials:
-        raise FemError(f"--design {path}: holds {x.shape[0]} material field(s), the scene has {n_materials}")
+    from fem.io import read_npz_array
+
+    x = read_npz_array(path, "x", option)
+    if x.ndim == 0 or x.shape[0] != n_materials:
+        raise FemError(f"{option} {path}: holds {x.shape[0] if x.ndim else 0} material field(s), "
+                       f"the scene has {n_materials}")
     return x
 
 
@@ -95,7 +87,7 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     settings = load_settings(args.settings, {"cost": args.cost, "n": args.n, "max_iter": args.max_iter,
                                              "move": args.move, "optimizer": args.optimizer})
     model = Model(scene)
-    x0 = scene.uniform_design() if args.init is None else load_design_file(args.init, scene.n_materials)
+    x0 = scene.uniform_design() if args.init is None else load_design_file(args.init, scene.n_materials, "--init")
     x0 = model.check_design(x0, f"--init {args.init}" if args.init else "initial design")
     out = Path(args.out) if args.out else Path("runs") / scene.name
     out.mkdir(parents=True, exist_ok=True)

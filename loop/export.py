@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fem.io import read_npz_array
 from fem.scene import Scene, scene_from_dict
 from loop.errors import LoopError
 
@@ -82,15 +83,7 @@ def load_run(run_dir: str | os.PathLike[str]) -> RunDesign:
     if not isinstance(config, dict) or not isinstance(config.get("scene"), dict):
         raise LoopError(f"{cfg_path} has no 'scene' table; it was not written by gripforge")
     scene = scene_from_dict(config["scene"])
-    try:
-        with np.load(npz_path) as data:
-            if "r" not in data:
-                raise LoopError(f"{npz_path} has no array 'r' (keys: {sorted(data.files)}); rerun the optimisation")
-            r = np.array(data["r"], dtype=float)
-    except (OSError, ValueError) as exc:
-        if isinstance(exc, LoopError):
-            raise
-        raise LoopError(f"{npz_path} is not a readable .npz file ({exc})") from None
+    r = read_npz_array(npz_path, "r", "design file")
     expected = (scene.n_materials, *scene.grid.shape)
     if r.shape != expected:
         raise LoopError(f"{npz_path}: 'r' has shape {r.shape}, the run's scene needs {expected}")
