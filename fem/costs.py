@@ -27,14 +27,23 @@ know the Darcy model's energy scale:
 
 * ``E_id``: the loss of the sealed reference design, every element solid
   (``r_1 = 1``): the least loss the Darcy model allows on the scene;
-* linear penalty: ``B = (EL_0 - E_id) / |phi_unpen,0|``, so that at the
-  initial design the penalty weighs as much as the unpenalised cost;
-* exponential penalty: ``B = (EL_0 - E_id) / 4`` and ``A = |phi_unpen,0| / e^4``:
-  the penalty also starts equal to ``|phi_unpen,0|`` but falls by ``e^-4``
+* linear penalty: ``B = (EL_0 - E_id) / (w |phi_unpen,0|)``, so that at the
+  initial design the penalty weighs ``w`` times the unpenalised cost;
+* exponential penalty: ``B = (EL_0 - E_id) / 4`` and ``A = w |phi_unpen,0| / e^4``:
+  the penalty also starts at ``w |phi_unpen,0|`` but falls by ``e^-4``
   once the loss reaches ``E_id``, and grows as steeply as the paper intends
   while the design leaks.
 
-(``EL_0`` and ``phi_unpen,0`` are taken at the initial design.)
+(``EL_0`` and ``phi_unpen,0`` are taken at the initial design.) The weight
+``w = penalty_weight`` defaults to 100, a measured choice: during a run
+``|phi_unpen|`` grows about a hundredfold from its value at a grey start
+(-0.29 to -27 on the 4 mm gripper), so with ``w = 1`` the penalty ends
+negligible and no design of the 4 mm linear set sealed (0 of 20); with
+``B`` 10x smaller still a leak path remained, with 100x smaller the design
+sealed and converged, with 1000x smaller it sealed but barely moved
+(D -0.22 mm against -0.59 mm). Within the paper's stated intent (airtight
+linear designs) ``w = 100`` is the default; give ``B`` or ``penalty_weight``
+to choose otherwise.
 """
 
 from __future__ import annotations
@@ -49,6 +58,7 @@ from fem.errors import FemError
 
 COSTS = ("compliance", "unpen", "lin", "exp")
 _EXP_SPAN = 4.0
+DEFAULT_PENALTY_WEIGHT = 100.0
 
 
 @dataclass(frozen=True)
@@ -64,6 +74,9 @@ class CostFunction:
         Penalty parameters; None means "resolve automatically" (see the module docstring).
     closing_sign : float
         ``delta = closing_sign * D``.
+    penalty_weight : float
+        ``w`` of the automatic ``B`` (linear) or ``A`` (exponential): the penalty's weight
+        against ``|phi_unpen|`` at the initial design (module docstring).
     """
 
     kind: str = "lin"
@@ -72,6 +85,7 @@ class CostFunction:
     B: float | None = None
     E_id: float | None = None
     closing_sign: float = 1.0
+    penalty_weight: float = DEFAULT_PENALTY_WEIGHT
 
     def __post_init__(self) -> None:
         if self.kind not in COSTS:
@@ -87,6 +101,10 @@ class CostFunction:
                                f"got {value!r}")
             if name != "E_id" and not value > 0:
                 raise FemError(f"cost {name} must be positive, got {value}")
+        weight = self.penalty_weight
+        if isinstance(weight, bool) or not (isinstance(weight, (int, float)) and math.isfinite(weight) and weight > 0):
+            raise FemError(f"cost penalty_weight must be a positive number (default {DEFAULT_PENALTY_WEIGHT:g}), "
+                           f"got {weight!r}")
 
     @property
     def needs_output(self) -> bool:
@@ -128,7 +146,7 @@ class CostFunction:
             span = reference_loss - e_id
         if not span > 0:
             span = max(abs(initial.energy_loss), 1e-300)
-        scale = max(abs(self.unpenalised(initial)), 1e-12)
+        scale = self.penalty_weight * max(abs(self.unpenalised(initial)), 1e-12)
         if self.kind == "lin":
             b = self.B if self.B is not None else span / scale
             return replace(self, B=b, E_id=e_id)
@@ -178,4 +196,4 @@ class CostFunction:
 
     def parameters(self) -> dict:
         return {"kind": self.kind, "n": self.n, "A": self.A, "B": self.B, "E_id": self.E_id,
-                "closing_sign": self.closing_sign}
+                "closing_sign": self.closing_sign, "penalty_weight": self.penalty_weight}

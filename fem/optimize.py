@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from fem.analysis import Evaluation, Model
-from fem.costs import COSTS, CostFunction
+from fem.costs import COSTS, DEFAULT_PENALTY_WEIGHT, CostFunction
 from fem.errors import FemError
 from fem.io import atomic_save_npz
 from fem.mma import MMA
@@ -65,6 +65,8 @@ class Settings:
         Strain-energy exponent of the cost (> 0, any real).
     A, B, E_id : float or None
         Penalty parameters; None resolves them automatically (:mod:`fem.costs`).
+    penalty_weight : float
+        Weight of the automatic penalty against ``|phi_unpen|`` at the start (:mod:`fem.costs`).
     optimizer : {'mma', 'nlopt_mma', 'nlopt_ccsaq'}
     max_iter : int
     move : float
@@ -92,6 +94,7 @@ class Settings:
     A: float | None = None
     B: float | None = None
     E_id: float | None = None
+    penalty_weight: float = DEFAULT_PENALTY_WEIGHT
     optimizer: str = "mma"
     max_iter: int = 200
     move: float = 0.1
@@ -111,7 +114,8 @@ class Settings:
             raise FemError(f"optimize.cost must be one of {COSTS}, got {self.cost!r}")
         if not (isinstance(self.n, (int, float)) and np.isfinite(self.n) and self.n > 0):
             raise FemError(f"optimize.n must be a positive real number (paper: 1, 2, 4), got {self.n!r}")
-        CostFunction(self.cost, self.n, self.A, self.B, self.E_id)  # validates n, A, B and E_id
+        CostFunction(self.cost, self.n, self.A, self.B, self.E_id,
+                     penalty_weight=self.penalty_weight)  # validates n, A, B, E_id and the weight
         if self.optimizer not in OPTIMIZERS:
             raise FemError(f"optimize.optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
         if not (isinstance(self.move, (int, float)) and 0 < self.move <= 1):
@@ -133,7 +137,8 @@ class Settings:
         if unknown:
             raise FemError(f"unknown key(s) {unknown} in [{where}]; valid keys are {sorted(known)}")
         values = dict(data)
-        for name in ("n", "move", "change_tol", "cost_tol", "stall_rel", "dual_ftol_rel", "A", "B", "E_id"):
+        for name in ("n", "move", "change_tol", "cost_tol", "stall_rel", "dual_ftol_rel", "A", "B", "E_id",
+                     "penalty_weight"):
             if isinstance(values.get(name), int) and not isinstance(values.get(name), bool):
                 values[name] = float(values[name])
         return cls(**values)
@@ -203,7 +208,8 @@ class _Loop:
         self.m, self.nel = x0.shape
         self.limits = scene.limits
         closing = scene.output.closing_sign if scene.output is not None else 1.0
-        self.cost = CostFunction(settings.cost, settings.n, settings.A, settings.B, settings.E_id, closing)
+        self.cost = CostFunction(settings.cost, settings.n, settings.A, settings.B, settings.E_id, closing,
+                                 settings.penalty_weight)
         # raa0: the curvature floor relative to a cost scaled to O(1) (TOPress scales to 1000 with raa0 = 1e-5)
         self.mma = MMA(x0.size, self.m, 0.0, 1.0, move=settings.move, raa0=1e-8)
         self.x = x0.copy()

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from fem.analysis import Model
-from fem.costs import CostFunction
+from fem.costs import DEFAULT_PENALTY_WEIGHT, CostFunction
 from fem.errors import FemError
 from fem.optimize import Settings, optimize
 from fem.scene import scene_from_dict
@@ -124,24 +124,34 @@ def test_auto_E_id_is_the_loss_of_the_all_solid_design(start_runs: dict) -> None
         assert sealed < model.energy_loss(rng.uniform(0, 1, size=x0.shape))
 
 
-def test_auto_B_of_phi_lin_makes_the_penalty_equal_phi_unpen_at_the_start(start_runs: dict) -> None:
+def test_auto_B_of_phi_lin_makes_the_penalty_weigh_w_times_phi_unpen_at_the_start(start_runs: dict) -> None:
     ev0, cost = start_runs["ev0"], start_runs["lin"].cost
+    w = cost.penalty_weight
+    assert w == DEFAULT_PENALTY_WEIGHT == 100.0
     phi0 = cost.unpenalised(ev0)
     assert phi0 < 0  # the uniform start closes the gripper a little
-    assert (ev0.energy_loss - cost.E_id) / cost.B == pytest.approx(abs(phi0), rel=1e-12)
-    assert cost.B == pytest.approx((ev0.energy_loss - cost.E_id) / abs(phi0), rel=1e-12)
-    # hence phi_lin starts at 0 (the unpenalised term and the penalty cancel)
-    assert start_runs["lin"].initial_cost == pytest.approx(0.0, abs=1e-12 * abs(phi0))
+    assert (ev0.energy_loss - cost.E_id) / cost.B == pytest.approx(w * abs(phi0), rel=1e-12)
+    assert cost.B == pytest.approx((ev0.energy_loss - cost.E_id) / (w * abs(phi0)), rel=1e-12)
+    # hence phi_lin starts at (w - 1) |phi_unpen,0|
+    assert start_runs["lin"].initial_cost == pytest.approx((w - 1) * abs(phi0), rel=1e-9)
 
 
-def test_auto_A_B_of_phi_exp_make_the_penalty_equal_phi_unpen_at_the_start(start_runs: dict) -> None:
+def test_auto_A_B_of_phi_exp_make_the_penalty_weigh_w_times_phi_unpen_at_the_start(start_runs: dict) -> None:
     ev0, cost = start_runs["ev0"], start_runs["exp"].cost
+    w = cost.penalty_weight
     phi0 = cost.unpenalised(ev0)
-    assert cost.A * math.exp((ev0.energy_loss - cost.E_id) / cost.B) == pytest.approx(abs(phi0), rel=1e-12)
-    # the documented rule: B = (EL_0 - E_id) / 4, A = |phi_unpen,0| / e^4
+    assert cost.A * math.exp((ev0.energy_loss - cost.E_id) / cost.B) == pytest.approx(w * abs(phi0), rel=1e-12)
+    # the documented rule: B = (EL_0 - E_id) / 4, A = w |phi_unpen,0| / e^4
     assert cost.B == pytest.approx((ev0.energy_loss - cost.E_id) / 4.0, rel=1e-12)
-    assert cost.A == pytest.approx(abs(phi0) / math.exp(4.0), rel=1e-12)
-    assert start_runs["exp"].initial_cost == pytest.approx(0.0, abs=1e-12 * abs(phi0))
+    assert cost.A == pytest.approx(w * abs(phi0) / math.exp(4.0), rel=1e-12)
+    assert start_runs["exp"].initial_cost == pytest.approx((w - 1) * abs(phi0), rel=1e-9)
+
+
+def test_penalty_weight_scales_the_automatic_B(start_runs: dict) -> None:
+    ev0, sealed = start_runs["ev0"], start_runs["lin"].cost.E_id
+    b = {w: CostFunction("lin", 1.0, closing_sign=CLOSING, penalty_weight=w).resolve(ev0, sealed).B
+         for w in (1.0, 10.0, 100.0)}
+    assert b[1.0] == pytest.approx(10 * b[10.0], rel=1e-12) == pytest.approx(100 * b[100.0], rel=1e-12)
 
 
 def test_given_parameters_are_kept_by_resolve(start_runs: dict) -> None:
@@ -190,6 +200,12 @@ def test_bad_A_or_B_fails_before_any_solve(name: str, bad: float, no_solves) -> 
     scene = scene_from_dict(small_gripper(2, 1))
     with pytest.raises(FemError, match=f"cost {name} must be (positive|a finite number)"):
         optimize(scene, scene.uniform_design(), Settings(cost="exp", **{name: bad}), progress=False)
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf"), True])
+def test_bad_penalty_weight_fails_naming_it(bad: float, no_solves) -> None:
+    with pytest.raises(FemError, match="penalty_weight must be a positive number"):
+        Settings.from_dict({"cost": "lin", "penalty_weight": bad})
 
 
 @pytest.mark.parametrize("name", ["A", "B", "E_id"])

@@ -135,10 +135,11 @@ def test_ranking_and_a_diverse_batch(tmp_path):
     assert select_batch(dirs, [0, 1, 2], 2, diversity=False) == [0, 1]
 
 
-@pytest.mark.parametrize("name", ["closed_loop", "open_loop"])
+@pytest.mark.parametrize("name", ["closed_loop", "open_loop", "bench_closed", "bench_open"])
 def test_the_benchmark_configs_load(name):
     from tests.loop.campaign_helpers import ROOT
 
     cfg = load_config(ROOT / "experiments" / "campaigns" / f"{name}.toml")
     assert cfg.rounds * cfg.designs_per_round == 20 and cfg.two_levels
-    assert cfg.open_loop == (name == "open_loop") and cfg.surrogate.enabled != cfg.open_loop
+    assert cfg.open_loop == (name in ("open_loop", "bench_open"))
+    assert cfg.surrogate.enabled != cfg.open_loop

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import json
 
 import numpy as np
 import pytest
@@ -245,3 +246,17 @@ def test_reports_refuse_an_empty_log(tmp_path):
 
     with pytest.raises(LoopError, match="no rows"):
         write_reports(ARROW_SCHEMA.empty_table(), tmp_path)
+
+
+def test_cli_emulate_summary_stores_an_endless_life_as_null(archive, tmp_path, monkeypatch):
+    """A gripper that never strains (or holds no material) has infinite cycles to failure, which JSON cannot
+    hold: the summary says null and the command succeeds."""
+    import loop.lab.virtual as virtual
+
+    monkeypatch.setattr(cli, "COMMAND_MODULES", ("loop.commands.lab",))
+    monkeypatch.setattr(virtual.GraspModel, "wear", lambda self, seed: (0.0, float("inf")))
+    plan = write_plan(tmp_path / "plan.csv", build_plan(["pinch"], objects=["sphere"], repeats=1, poses="0",
+                                                        durability_cycles=None))
+    assert cli.main(["lab", "emulate", str(plan), "--designs", str(archive.root)]) == 0
+    summary = json.loads((tmp_path / "plan.log.parquet.summary.json").read_text())
+    assert summary["designs"][0]["cycles_to_failure"] is None

@@ -1,0 +1,145 @@
+"""Closed loop against the open-loop baseline on the virtual lab, with the same lab budget, over seeds.
+
+Usage (from the repository root; resumable: a campaign that finished is read back, one that was killed
+resumes)::
+
+    python experiments/campaigns/benchmark.py [--seeds 0,1,2] [--workers 2] [--out runs/campaign-bench]
+
+Runs ``bench_closed.toml`` and ``bench_open.toml`` (this folder) once per seed, as campaigns named
+``<name>-s<seed>``, two at a time on the machine's cores (one BLAS thread each), then writes
+``benchmark.json``, ``benchmark.md`` and ``benchmark.png`` here: per seed the best measured sphere
+retention force of each loop (the mean of its repeats at the centre pose, as the campaign's lab round
+records it), the ratio closed / open, and the best-so-far force after every round.
+
+Target (issue 7): closed loop at least 1.25x the open loop, median over the seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from multiprocessing import get_context
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+CONFIGS = {"closed": HERE / "bench_closed.toml", "open": HERE / "bench_open.toml"}
+TARGET_RATIO = 1.25
+
+
+def seeded(path: Path, seed: int, out: Path):
+    """The campaign config of ``path`` with its seed, name and output root set for one benchmark run."""
+    from loop.campaign.config import load_config
+
+    cfg = load_config(path)
+    levels = {f: replace(getattr(cfg, f), settings=replace(getattr(cfg, f).settings, seed=seed))
+              for f in ("screening", "full")}
+    return replace(cfg, seed=seed, name=f"{cfg.name}-s{seed}", out_root=out, **levels)
+
+
+def run_one(loop: str, seed: int, out: str) -> dict:
+    """Run (or finish) one campaign and return its measured history."""
+    os.environ.setdefault("MKL_NUM_THREADS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from loop.campaign.report import campaign_status
+    from loop.campaign.runner import campaign_folder, run_campaign
+
+    cfg = seeded(CONFIGS[loop], seed, Path(out))
+    t0 = time.perf_counter()
+    log_path = Path(out) / f"{cfg.name}.log"
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    with log_path.open("a") as log:
+        result = run_campaign(cfg, log=lambda line: print(line, file=log, flush=True))
+    seconds = time.perf_counter() - t0
+    status = campaign_status(campaign_folder(cfg.campaign_dir))
+    best_so_far, best = [], None
+    for r in status["rounds"]:
+        if r["best_measured_N"] is not None:
+            best = r["best_measured_N"] if best is None else max(best, r["best_measured_N"])
+        best_so_far.append(best)
+    return {"loop": loop, "seed": seed, "campaign": cfg.name, "rounds_done": result.rounds_done,
+            "message": result.message, "seconds_this_call": seconds, "tested": len(status["tested"]),
+            "best_sphere_N": best, "best_so_far_by_round": best_so_far,
+            "best_design": status["best"][0]["design_id"] if status["best"] else None}
+
+
+def plot(runs: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), constrained_layout=True)
+    for r in runs:
+        style = "-o" if r["loop"] == "closed" else "--s"
+        ys = [float("nan") if v is None else v for v in r["best_so_far_by_round"]]
+        ax.plot(range(1, len(ys) + 1), ys, style, label=f"{r['loop']} loop, seed {r['seed']}")
+    ax.set_xlabel("lab round")
+    ax.set_ylabel("best measured sphere force so far (N)")
+    ax.set_title("closed vs open loop on the virtual lab (same lab budget)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def markdown(summary: dict) -> str:
+    lines = ["# Closed loop vs open loop (issue 7), measured", "",
+             f"Command: `{summary['command']}` at commit `{summary['commit']}`; "
+             f"{summary['wall_seconds']:.0f} s wall on this 2-core machine.", "",
+             "| seed | open loop best (N) | closed loop best (N) | ratio closed / open | tested (open, closed) |",
+             "|---|---|---|---|---|"]
+    for s in summary["seeds"]:
+        ratio = "-" if s["ratio"] is None else f"{s['ratio']:.2f}"
+        lines.append(f"| {s['seed']} | {s['open_N']:.3f} | {s['closed_N']:.3f} | {ratio} | "
+                     f"{s['tested_open']}, {s['tested_closed']} |")
+    med = summary["median_ratio"]
+    lines += ["", f"Median ratio over seeds: **{'-' if med is None else f'{med:.2f}'}** "
+              f"(target >= {TARGET_RATIO}): **{'met' if summary['target_met'] else 'not met'}**.", "",
+              "![best so far per round](benchmark.png)", ""]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", default=str(ROOT / "runs" / "campaign-bench"))
+    parser.add_argument("--report", default=str(HERE))
+    args = parser.parse_args(argv)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    jobs = [(loop, s) for s in seeds for loop in ("closed", "open")]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
+        runs = list(pool.map(run_one, *zip(*jobs, strict=True), [args.out] * len(jobs)))
+    by = {(r["loop"], r["seed"]): r for r in runs}
+    rows = []
+    for s in seeds:
+        o, c = by[("open", s)]["best_sphere_N"] or 0.0, by[("closed", s)]["best_sphere_N"] or 0.0
+        rows.append({"seed": s, "open_N": o, "closed_N": c, "ratio": c / o if o > 0 else None,
+                     "tested_open": by[("open", s)]["tested"], "tested_closed": by[("closed", s)]["tested"]})
+    ratios = [r["ratio"] for r in rows if r["ratio"] is not None]
+    median = statistics.median(ratios) if ratios else None
+    import subprocess
+
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=ROOT).stdout.strip()
+    summary = {"command": "python experiments/campaigns/benchmark.py --seeds " + args.seeds,
+               "commit": commit, "wall_seconds": time.perf_counter() - t0, "target_ratio": TARGET_RATIO,
+               "median_ratio": median, "target_met": median is not None and median >= TARGET_RATIO,
+               "seeds": rows, "runs": runs}
+    report = Path(args.report)
+    (report / "benchmark.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (report / "benchmark.md").write_text(markdown(summary))
+    plot(runs, report / "benchmark.png")
+    print(json.dumps({k: summary[k] for k in ("median_ratio", "target_met", "seeds")}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,129 @@
+"""Build the surrogate's acceptance dataset: CPPN-seeded TO runs at 4 mm, answered by the virtual lab.
+
+Usage (from the repository root; resumable, a re-run skips finished work)::
+
+    python experiments/surrogate/make_dataset.py [--out runs/surrogate-dataset] [--workers 2]
+                                                 [--designs-per-set 20] [--max-iter 60] [--no-retrain]
+
+Steps
+-----
+1. **Designs.** Six sets of CPPN-seeded optimisations on the 4 mm gripper
+   (``experiments/scenes/gripper_4mm.toml``), one per cost function of the
+   paper's sets plus ``lin`` at ``n = 2`` (``unpen``, ``lin`` n = 1 and 2,
+   ``exp`` n = 1, 2, 4), each with its own seed so that no two sets share
+   their initial patterns, run by the baseline runner
+   (:func:`loop.baseline.run_set`) with ``max_iter`` MMA iterations.
+2. **Archive.** A flat design archive ``OUT/designs/<set>-d<dd>`` of links
+   to the run folders (the design id is the link's name).
+3. **Grasps.** Two campaign rounds (designs 0-9 of every set in ``r01``,
+   the rest in ``r02``), each a reduced plan of the paper's protocol: the
+   three objects at five poses (0: centre; 2: dy = 5 mm; 10: dx = 5 mm;
+   24: dx = dy = 10 mm; 30: tilt 15 deg / 15 deg), three repeats, no
+   durability block; answered by the virtual lab (seed 0) into
+   ``OUT/logs/<round>.parquet``.
+4. **Report.** ``gripforge surrogate retrain`` with design-grouped 5-fold
+   cross-validation of the deep ensemble against the paper's linear fit,
+   its report written to ``experiments/surrogate/acceptance/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+SCENE = ROOT / "experiments" / "scenes" / "gripper_4mm.toml"
+REPORT = ROOT / "experiments" / "surrogate" / "acceptance"
+
+# (set name, cost, n, seed): the paper's five cost functions plus lin at n = 2
+SETS = (("unpen", "unpen", 1.0, 101), ("lin1", "lin", 1.0, 102), ("lin2", "lin", 2.0, 103),
+        ("exp1", "exp", 1.0, 104), ("exp2", "exp", 2.0, 105), ("exp4", "exp", 4.0, 106))
+POSES = "0,2,10,24,30"
+OBJECTS = "sphere,cube,coin"
+REPEATS = 3
+
+
+def set_config(out: Path, name: str, cost: str, n: float, seed: int, designs: int, max_iter: int) -> Path:
+    """Write one set config (the baseline runner's TOML) and return its path."""
+    path = out / "configs" / f"{name}.toml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(
+        f'name = "{name}"\nlabel = "{cost}, n = {n:g} (surrogate dataset)"\nseed = {seed}\n'
+        f'designs = {designs}\nstride = 5\ninit = "cppn"\nout = "{(out / "sets").as_posix()}"\nlevel = "4mm"\n\n'
+        f'[levels]\n4mm = "{SCENE.as_posix()}"\n\n'
+        f'[optimize]\ncost = "{cost}"\nn = {n!r}\nmax_iter = {max_iter}\nmove = 0.1\nchange_tol = 0.01\n')
+    return path
+
+
+def link_archive(out: Path, designs: int) -> dict[str, list[str]]:
+    """Link every finished run folder into ``OUT/designs``; return the design ids per round."""
+    archive = out / "designs"
+    archive.mkdir(parents=True, exist_ok=True)
+    rounds: dict[str, list[str]] = {"r01": [], "r02": []}
+    for name, *_ in SETS:
+        for d in range(designs):
+            run = out / "sets" / "4mm" / name / f"design_{d:02d}"
+            if not (run / "result.json").is_file():
+                continue
+            design_id = f"{name}-d{d:02d}"
+            link = archive / design_id
+            if not link.exists():
+                link.symlink_to(os.path.relpath(run, archive))
+            rounds["r01" if d < designs // 2 else "r02"].append(design_id)
+    return rounds
+
+
+def gripforge(*args: str) -> None:
+    """Run one gripforge command of this environment, stopping the script if it fails."""
+    exe = Path(sys.executable).with_name("gripforge")
+    subprocess.run([str(exe), *args], check=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", default=str(ROOT / "runs" / "surrogate-dataset"))
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--designs-per-set", type=int, default=20)
+    parser.add_argument("--max-iter", type=int, default=60)
+    parser.add_argument("--no-retrain", action="store_true")
+    parser.add_argument("--report", default=str(REPORT), help="folder of the retrain report")
+    args = parser.parse_args(argv)
+    out = Path(args.out).resolve()
+
+    from loop.baseline import load_config, run_set
+
+    t0 = time.perf_counter()
+    for name, cost, n, seed in SETS:
+        cfg = load_config(set_config(out, name, cost, n, seed, args.designs_per_set, args.max_iter))
+        run_set(cfg, workers=args.workers)
+    t_designs = time.perf_counter() - t0
+
+    rounds = link_archive(out, args.designs_per_set)
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    t1 = time.perf_counter()
+    for rnd, ids in rounds.items():
+        log = logs / f"{rnd}.parquet"
+        if log.is_file() or not ids:
+            continue
+        plan = out / "plans" / f"{rnd}.csv"
+        plan.parent.mkdir(exist_ok=True)
+        gripforge("lab", "plan", *ids, "--designs", str(out / "designs"), "--objects", OBJECTS, "--poses", POSES,
+                  "--repeats", str(REPEATS), "--no-durability", "--plan-id", f"{rnd}-dataset", "--out", str(plan))
+        gripforge("lab", "emulate", str(plan), "--designs", str(out / "designs"), "--out", str(log))
+    t_lab = time.perf_counter() - t1
+    n_designs = sum(len(v) for v in rounds.values())
+    print(f"dataset: {n_designs} designs in {t_designs:.0f} s of TO, grasps emulated in {t_lab:.0f} s -> {logs}")
+
+    if not args.no_retrain:
+        gripforge("surrogate", "retrain", "--logs", str(logs), "--designs", str(out / "designs"),
+                  "--registry", str(out / "registry"), "--folds", "5", "--report", args.report)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
