@@ -34,16 +34,19 @@ know the Darcy model's energy scale:
   once the loss reaches ``E_id``, and grows as steeply as the paper intends
   while the design leaks.
 
-(``EL_0`` and ``phi_unpen,0`` are taken at the initial design.) The weight
-``w = penalty_weight`` defaults to 100, a measured choice: during a run
-``|phi_unpen|`` grows about a hundredfold from its value at a grey start
-(-0.29 to -27 on the 4 mm gripper), so with ``w = 1`` the penalty ends
-negligible and no design of the 4 mm linear set sealed (0 of 20); with
-``B`` 10x smaller still a leak path remained, with 100x smaller the design
-sealed and converged, with 1000x smaller it sealed but barely moved
-(D -0.22 mm against -0.59 mm). Within the paper's stated intent (airtight
-linear designs) ``w = 100`` is the default; give ``B`` or ``penalty_weight``
-to choose otherwise.
+``EL_0`` and ``phi_unpen,0`` are taken at a reference design: the scene's
+uniform design in :func:`fem.optimize.optimize`, so that all starts on one
+scene (the twenty CPPN patterns of a set) share ``A`` and ``B``; scaled at
+each pattern instead, ``B`` varied a hundredfold across a set, because a
+pattern's ``|phi_unpen,0|`` can be near zero (D = -0.01 mm). The weight
+``w = penalty_weight`` defaults to 1000, a measured choice on the 4 mm gripper
+(150 MMA iterations, three CPPN starts, Darcy ``eta = 0.5``): ``|phi_unpen|`` grows
+from 0.06 at the uniform design to 30-50 at the end of a run, so a weight of 1
+leaves the penalty negligible (0 of 20 linear designs sealed after
+thresholding); with ``w = 100`` 1 of 3 sealed, with ``w = 1000`` 3 of 3, at a
+smaller displacement (D -0.25 to -0.31 mm against -0.36 to -0.84 mm). The
+paper's intent is airtight linear designs; give ``B`` or ``penalty_weight`` to
+choose otherwise.
 """
 
 from __future__ import annotations
@@ -58,7 +61,7 @@ from fem.errors import FemError
 
 COSTS = ("compliance", "unpen", "lin", "exp")
 _EXP_SPAN = 4.0
-DEFAULT_PENALTY_WEIGHT = 100.0
+DEFAULT_PENALTY_WEIGHT = 1000.0
 
 
 @dataclass(frozen=True)
@@ -126,12 +129,14 @@ class CostFunction:
         return -delta / ev.strain_energy_mJ ** (1.0 / self.n)
 
     def resolve(self, initial: Evaluation, sealed_loss: float | None,
-                reference_loss: float | None = None) -> CostFunction:
-        """Fill in the automatic ``A``, ``B`` and ``E_id`` from the initial design.
+                reference: Evaluation | None = None) -> CostFunction:
+        """Fill in the automatic ``A``, ``B`` and ``E_id``.
 
-        ``reference_loss`` (the loss of a leaky reference, such as the scene's
-        uniform design) sets the span ``EL_0 - E_id`` when the initial design is
-        already sealed (``EL_0`` at ``E_id``), where the span would vanish.
+        ``reference`` is the state the automatic penalty is scaled at: its loss
+        ``EL_ref`` and unpenalised cost ``phi_unpen,ref`` set ``B`` (and ``A``);
+        the optimiser passes the scene's uniform design, so that every start on
+        a scene (every CPPN pattern of a set) gets the same parameters, as in
+        the paper's sets. Without it the initial design is the reference.
         """
         if self.needs_output and not initial.strain_energy_mJ > 0:
             raise FemError("cost: at the initial design the strain energy is not positive, so -D/SE^(1/n) is "
@@ -141,12 +146,11 @@ class CostFunction:
         e_id = self.E_id if self.E_id is not None else sealed_loss
         if e_id is None:
             raise FemError("cost E_id is 'auto' but no sealed reference loss was given")
-        span = initial.energy_loss - e_id
-        if not span > 1e-3 * abs(e_id) and reference_loss is not None:
-            span = reference_loss - e_id
+        ref = initial if reference is None else reference
+        span = ref.energy_loss - e_id
         if not span > 0:
-            span = max(abs(initial.energy_loss), 1e-300)
-        scale = self.penalty_weight * max(abs(self.unpenalised(initial)), 1e-12)
+            span = max(abs(ref.energy_loss), 1e-300)
+        scale = self.penalty_weight * max(abs(self.unpenalised(ref)), 1e-12)
         if self.kind == "lin":
             b = self.B if self.B is not None else span / scale
             return replace(self, B=b, E_id=e_id)

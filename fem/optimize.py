@@ -276,7 +276,10 @@ def _start_cost(loop: _Loop) -> None:
     if not ev0.converged:
         raise _AnalysisFailedError(ev0, f"the analysis of the initial design failed: {ev0.reason}")
     sealed = model.energy_loss(np.ones_like(loop.x0)) if cost.needs_energy_loss and cost.E_id is None else None
-    reference = model.energy_loss(loop.scene.uniform_design()) if cost.needs_energy_loss else None
+    # the automatic penalty is scaled at the scene's uniform design, so every start on a scene gets the same A, B
+    reference = model.evaluate(loop.scene.uniform_design(), gradients=()) if cost.needs_energy_loss else None
+    if reference is not None and not reference.converged:
+        raise _AnalysisFailedError(reference, f"the analysis of the uniform reference design failed: {reference.reason}")
     loop.cost = cost.resolve(ev0, sealed, reference)
     loop.initial_cost = float(loop.cost.value_and_gradient(_with_zero_gradients(ev0, loop.cost))[0])
     magnitude = loop.cost.magnitude(ev0)

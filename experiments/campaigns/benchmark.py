@@ -32,7 +32,7 @@ CONFIGS = {"closed": HERE / "bench_closed.toml", "open": HERE / "bench_open.toml
 TARGET_RATIO = 1.25
 
 
-def seeded(path: Path, seed: int, out: Path):
+def seeded(path: Path | str, seed: int, out: Path):
     """The campaign config of ``path`` with its seed, name and output root set for one benchmark run."""
     from loop.campaign.config import load_config
 
@@ -42,14 +42,14 @@ def seeded(path: Path, seed: int, out: Path):
     return replace(cfg, seed=seed, name=f"{cfg.name}-s{seed}", out_root=out, **levels)
 
 
-def run_one(loop: str, seed: int, out: str) -> dict:
+def run_one(loop: str, seed: int, out: str, config: str) -> dict:
     """Run (or finish) one campaign and return its measured history."""
     os.environ.setdefault("MKL_NUM_THREADS", "1")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from loop.campaign.report import campaign_status
     from loop.campaign.runner import campaign_folder, run_campaign
 
-    cfg = seeded(CONFIGS[loop], seed, Path(out))
+    cfg = seeded(config, seed, Path(out))
     t0 = time.perf_counter()
     log_path = Path(out) / f"{cfg.name}.log"
     log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -111,12 +111,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", default=str(ROOT / "runs" / "campaign-bench"))
     parser.add_argument("--report", default=str(HERE))
+    parser.add_argument("--closed", default=str(CONFIGS["closed"]), help="closed-loop campaign config")
+    parser.add_argument("--open", default=str(CONFIGS["open"]), help="open-loop campaign config")
     args = parser.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",")]
     jobs = [(loop, s) for s in seeds for loop in ("closed", "open")]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-        runs = list(pool.map(run_one, *zip(*jobs, strict=True), [args.out] * len(jobs)))
+        configs = {"closed": args.closed, "open": args.open}
+        runs = list(pool.map(run_one, *zip(*jobs, strict=True), [args.out] * len(jobs),
+                             [configs[loop] for loop, _ in jobs]))
     by = {(r["loop"], r["seed"]): r for r in runs}
     rows = []
     for s in seeds:

@@ -7,9 +7,9 @@ Usage (from the repository root; resumable, a re-run skips finished work)::
 
 Steps
 -----
-1. **Designs.** Six sets of CPPN-seeded optimisations on the 4 mm gripper
+1. **Designs.** Five sets of CPPN-seeded optimisations on the 4 mm gripper
    (``experiments/scenes/gripper_4mm.toml``), one per cost function of the
-   paper's sets plus ``lin`` at ``n = 2`` (``unpen``, ``lin`` n = 1 and 2,
+   paper's five sets (``unpen``, ``lin`` n = 1,
    ``exp`` n = 1, 2, 4), each with its own seed so that no two sets share
    their initial patterns, run by the baseline runner
    (:func:`loop.baseline.run_set`) with ``max_iter`` MMA iterations.
@@ -40,7 +40,7 @@ SCENE = ROOT / "experiments" / "scenes" / "gripper_4mm.toml"
 REPORT = ROOT / "experiments" / "surrogate" / "acceptance"
 
 # (set name, cost, n, seed): the paper's five cost functions plus lin at n = 2
-SETS = (("unpen", "unpen", 1.0, 101), ("lin1", "lin", 1.0, 102), ("lin2", "lin", 2.0, 103),
+SETS = (("unpen", "unpen", 1.0, 101), ("lin1", "lin", 1.0, 102),
         ("exp1", "exp", 1.0, 104), ("exp2", "exp", 2.0, 105), ("exp4", "exp", 4.0, 106))
 POSES = "0,2,10,24,30"
 OBJECTS = "sphere,cube,coin"
@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=str(ROOT / "runs" / "surrogate-dataset"))
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--designs-per-set", type=int, default=20)
-    parser.add_argument("--max-iter", type=int, default=60)
+    parser.add_argument("--max-iter", type=int, default=40)
     parser.add_argument("--no-retrain", action="store_true")
     parser.add_argument("--report", default=str(REPORT), help="folder of the retrain report")
     args = parser.parse_args(argv)

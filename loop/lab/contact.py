@@ -82,9 +82,27 @@ def solve_lcp(W: np.ndarray, q: np.ndarray, max_pivots: int = 40) -> np.ndarray:
         if not (bad_l.any() or bad_w.any()):
             return np.maximum(lam, 0.0)
         active = (active & ~bad_l) | bad_w
-    L = np.linalg.cholesky(W)
+    L = _psd_cholesky(W)
     lam, _ = nnls(L.T, -sla.solve_triangular(L, q, lower=True), maxiter=50 * n)
     return lam
+
+
+def _psd_cholesky(W: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor of ``W + delta I`` with the smallest ``delta`` in ``{0, 1e-12, 1e-10, ...} max diag W``
+    that factors: a compliance matrix of contact candidates is only semi-definite when two candidates couple
+    identically (coincident or mirrored nodes), and round-off can then make it slightly indefinite. When no
+    such shift up to ``1e-4 max diag W`` helps, the nearest semi-definite matrix is factored instead."""
+    scale = float(np.abs(np.diag(W)).max()) if W.size else 1.0
+    for delta in (0.0, 1e-12, 1e-10, 1e-8, 1e-6, 1e-4):
+        try:
+            return np.linalg.cholesky(W + delta * scale * np.eye(W.shape[0]))
+        except np.linalg.LinAlgError:
+            continue
+    # far from semi-definite: compliance columns of near-void regions carry solver error; use the nearest
+    # semi-definite matrix (negative eigenvalues clipped to a floor)
+    s, V = np.linalg.eigh(0.5 * (W + W.T))
+    s = np.maximum(s, 1e-10 * max(float(s.max()), scale))
+    return np.linalg.cholesky((V * s) @ V.T)
 
 
 @dataclass(frozen=True)

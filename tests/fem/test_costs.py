@@ -127,7 +127,7 @@ def test_auto_E_id_is_the_loss_of_the_all_solid_design(start_runs: dict) -> None
 def test_auto_B_of_phi_lin_makes_the_penalty_weigh_w_times_phi_unpen_at_the_start(start_runs: dict) -> None:
     ev0, cost = start_runs["ev0"], start_runs["lin"].cost
     w = cost.penalty_weight
-    assert w == DEFAULT_PENALTY_WEIGHT == 100.0
+    assert w == DEFAULT_PENALTY_WEIGHT == 1000.0
     phi0 = cost.unpenalised(ev0)
     assert phi0 < 0  # the uniform start closes the gripper a little
     assert (ev0.energy_loss - cost.E_id) / cost.B == pytest.approx(w * abs(phi0), rel=1e-12)
@@ -285,15 +285,17 @@ def test_exp_larger_A_is_a_stronger_penalty_and_leaves_less_energy_loss() -> Non
 
 
 def test_exp_larger_B_is_a_weaker_penalty_and_leaves_more_energy_loss() -> None:
-    auto = _run("exp")  # B = (EL_0 - E_id) / 4
-    steep = _run("exp", B=0.5 * auto.cost.B)
+    # weight 1: the penalty and -D/SE start level, the regime where B visibly trades one for the other
+    # (with the default weight 1000 the penalty dominates whatever B, and both runs seal alike)
+    auto = _run("exp", penalty_weight=1.0)  # B = (EL_0 - E_id) / 4
+    steep = _run("exp", B=0.5 * auto.cost.B, penalty_weight=1.0)
     assert steep.cost.A == pytest.approx(auto.cost.A, rel=1e-12)  # A does not depend on B
     assert _el(auto) > 1.3 * _el(steep)
 
 
 def test_exp_larger_E_id_with_fixed_A_B_is_a_weaker_penalty() -> None:
     """``A exp((EL - E_id) / B)``: raising E_id by 4 B divides the penalty by e^4."""
-    auto = _run("exp")
+    auto = _run("exp", penalty_weight=1.0)
     A, B = 100.0 * auto.cost.A, auto.cost.B
     low = _run("exp", A=A, B=B)  # E_id automatic: the sealed loss
     high = _run("exp", A=A, B=B, E_id=low.cost.E_id + 4.0 * B)
@@ -308,3 +310,17 @@ def test_larger_n_gives_a_design_with_more_strain_energy_and_closing() -> None:
     d_high = CLOSING * high.evaluation.output_displacement_mm
     assert se_high > 10.0 * se_low
     assert d_high > 10.0 * d_low > 0
+
+
+def test_automatic_penalty_is_scaled_at_the_uniform_design_so_every_start_shares_it() -> None:
+    scene = scene_from_dict(small_gripper(2, 1))
+    rng = np.random.default_rng(3)
+    x_u = scene.uniform_design()
+    starts = [x_u, np.clip(x_u + rng.uniform(-0.15, 0.15, x_u.shape), 0, 1)]
+    runs = [optimize(scene, x0, Settings(cost="lin", max_iter=1), progress=False) for x0 in starts]
+    assert runs[0].cost.B == pytest.approx(runs[1].cost.B, rel=1e-12)
+    model = Model(scene)
+    # ... and it is the uniform design's: B = (EL_u - E_id) / (w |phi_unpen,u|)
+    ev_u = model.evaluate(scene.uniform_design(), gradients=())
+    cost = runs[1].cost
+    assert cost.B == pytest.approx((ev_u.energy_loss - cost.E_id) / (1000.0 * abs(cost.unpenalised(ev_u))), rel=1e-9)

@@ -242,7 +242,7 @@ def _failing_amg(model: Model):
 
 
 def test_a_solve_that_misses_its_tolerance_mid_run_fails_the_run(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The start is analysed with an exact factor; from the third analysis on, AMG with one CG iteration."""
+    """Start, uniform reference and iteration 0 are analysed with an exact factor; then AMG with one CG iteration."""
     scene = scene_from_dict(small_gripper(2, 1))
     model = Model(scene)
     original = Model.evaluate
@@ -250,7 +250,7 @@ def test_a_solve_that_misses_its_tolerance_mid_run_fails_the_run(monkeypatch: py
 
     def evaluate(self, x, gradients=("strain_energy", "output_displacement", "energy_loss", "volume")):
         calls["n"] += 1
-        if calls["n"] == 3:
+        if calls["n"] == 4:
             self.elastic_solver = _failing_amg(self)
         return original(self, x, gradients)
 
@@ -278,7 +278,7 @@ def test_nlopt_solve_failure_mid_run_gives_status_failed(monkeypatch: pytest.Mon
 
     def evaluate(self, x, gradients=("strain_energy", "output_displacement", "energy_loss", "volume")):
         calls["n"] += 1
-        if calls["n"] == 3:
+        if calls["n"] == 4:
             self.elastic_solver = _failing_amg(self)
         return original(self, x, gradients)
 

@@ -185,6 +185,20 @@ def test_solve_lcp_meets_the_complementarity_conditions():
     assert lam.min() >= 0 and w.min() >= -1e-9 and abs(lam @ w) < 1e-8
 
 
+def test_solve_lcp_on_a_semi_definite_matrix_from_coupled_duplicates():
+    """Two candidates with identical coupling make W singular (and round-off slightly indefinite)."""
+    rng = np.random.default_rng(5)
+    M = rng.standard_normal((12, 8))
+    M = np.vstack([M, M[:3]])  # three duplicated rows: rank 8 of 15
+    W = M @ M.T
+    W[0, 0] -= 1e-13 * W[0, 0]  # the round-off that broke a plain Cholesky factorisation
+    q = rng.standard_normal(15)
+    lam = solve_lcp(W, q, max_pivots=1)  # no exact pivoting: the factorised fallback decides
+    w = W @ lam + q
+    assert np.isfinite(lam).all() and lam.min() >= 0
+    assert w.min() >= -1e-5 * np.abs(q).max() and abs(lam @ w) < 1e-5 * np.abs(q).max() * (1 + lam.sum())
+
+
 def test_plate_obstacle_stops_a_rising_node():
     C = np.eye(3) * 2.0
     res = contact_forces(C, np.array([[0.0, 0.0, 9.0]]), np.array([[0.0, 0.0, 3.0]]), np.array([1.0]),
