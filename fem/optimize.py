@@ -279,7 +279,8 @@ def _start_cost(loop: _Loop) -> None:
     # the automatic penalty is scaled at the scene's uniform design, so every start on a scene gets the same A, B
     reference = model.evaluate(loop.scene.uniform_design(), gradients=()) if cost.needs_energy_loss else None
     if reference is not None and not reference.converged:
-        raise _AnalysisFailedError(reference, f"the analysis of the uniform reference design failed: {reference.reason}")
+        raise _AnalysisFailedError(reference,
+                                   f"the analysis of the uniform reference design failed: {reference.reason}")
     loop.cost = cost.resolve(ev0, sealed, reference)
     loop.initial_cost = float(loop.cost.value_and_gradient(_with_zero_gradients(ev0, loop.cost))[0])
     magnitude = loop.cost.magnitude(ev0)

@@ -59,19 +59,19 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     return 0 if ev.converged else 1
 
 
-def load_settings(path: str | None, overrides: dict):
-    """Optimiser settings from a TOML file's ``[optimize]`` table, then command-line overrides."""
+def load_settings(path: str | None, overrides: dict, defaults: dict | None = None):
+    """Optimiser settings: ``defaults`` (a fidelity level's), a TOML file's ``[optimize]`` table, then overrides."""
     from fem.io import read_toml
     from fem.optimize import Settings
 
-    table: dict = {}
+    table: dict = dict(defaults or {})
     if path is not None:
         p = Path(path)
         data = read_toml(p, "--settings")
         extra = sorted(set(data) - {"optimize"})
         if extra:
             raise FemError(f"--settings {p}: unknown table(s) {extra}; put the settings in [optimize]")
-        table = dict(data.get("optimize", {}))
+        table.update(data.get("optimize", {}))
     table.update({k: v for k, v in overrides.items() if v is not None})
     return Settings.from_dict(table)
 
@@ -84,10 +84,21 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     from fem.scene import load_scene
 
     scene = load_scene(args.scene)
+    defaults = {}
+    if args.level is not None:  # the scene is the base of a fidelity level (fem.fidelity)
+        from fem.fidelity import level
+
+        setup = level(args.level, scene)
+        scene, defaults = setup.scene, {"max_iter": setup.level.max_iter}
     settings = load_settings(args.settings, {"cost": args.cost, "n": args.n, "max_iter": args.max_iter,
-                                             "move": args.move, "optimizer": args.optimizer})
+                                             "move": args.move, "optimizer": args.optimizer}, defaults)
     model = Model(scene)
     x0 = scene.uniform_design() if args.init is None else load_design_file(args.init, scene.n_materials, "--init")
+    if args.level is not None and x0.shape[1:] != scene.grid.shape and x0.ndim in (3, 4):
+        from fem.fidelity import resample_design
+
+        print(f"--init {args.init}: resampled from grid {x0.shape[1:]} to the level's {scene.grid.shape}")
+        x0 = resample_design(x0, x0.shape[1:], scene.grid)
     x0 = model.check_design(x0, f"--init {args.init}" if args.init else "initial design")
     out = Path(args.out) if args.out else Path("runs") / scene.name
     out.mkdir(parents=True, exist_ok=True)
@@ -129,6 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-iter", type=int, dest="max_iter")
     p.add_argument("--move", type=float, help="MMA move limit in (0, 1]")
     p.add_argument("--optimizer", choices=("mma", "nlopt_mma", "nlopt_ccsaq"))
+    p.add_argument("--level", help="fidelity level built from the (3D) scene: 2d, 4mm, 2mm or 1mm (fem.fidelity); "
+                                   "sets the grid, solver and iteration cap, and resamples --init to it")
     p.set_defaults(func=cmd_optimize)
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)

@@ -17,6 +17,10 @@ so the mean of the field, a material's volume fraction, is preserved exactly
 (up to rounding) for any pair of resolutions, refinement or coarsening.
 2D designs (``(nx, nz)``) are extrusions along y: their resampled
 ``(nx', nz')`` section is repeated along the canonical y axis.
+
+The averaging itself lives in :mod:`fem.resample` (the fidelity levels of
+:mod:`fem.fidelity` move designs with it too); this module fixes the canonical
+grid and turns the fem layer's errors into :class:`SurrogateError`.
 """
 
 from __future__ import annotations
@@ -25,6 +29,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from fem import resample as _fem
+from fem.errors import FemError
 from surrogate.errors import SurrogateError
 
 __all__ = ["CANONICAL_SHAPE", "overlap_weights", "resample_cells", "to_canonical"]
@@ -34,19 +40,20 @@ CANONICAL_SHAPE: tuple[int, int, int] = (16, 16, 32)
 
 
 def overlap_weights(n_in: int, n_out: int) -> np.ndarray:
-    """Overlap matrix :math:`W` (``(n_out, n_in)``) of two uniform partitions of [0, 1]."""
-    if n_in < 1 or n_out < 1:
-        raise SurrogateError(f"resampling needs at least one cell per axis, got {n_in} -> {n_out}")
-    # edges in integer units of 1 / (n_in * n_out): the overlaps are exact integers
-    e_in = np.arange(n_in + 1, dtype=np.int64) * n_out
-    e_out = np.arange(n_out + 1, dtype=np.int64) * n_in
-    lo = np.maximum(e_out[:-1, None], e_in[None, :-1])
-    hi = np.minimum(e_out[1:, None], e_in[None, 1:])
-    return np.clip(hi - lo, 0, None) / n_in
+    """Overlap matrix :math:`W` (``(n_out, n_in)``) of two uniform partitions of [0, 1].
+
+    See :func:`fem.resample.overlap_weights`.
+    """
+    try:
+        return _fem.overlap_weights(n_in, n_out)
+    except FemError as exc:
+        raise SurrogateError(str(exc)) from None
 
 
 def resample_cells(field: np.ndarray, shape: Sequence[int]) -> np.ndarray:
-    """Volume-average ``field`` (any number of leading channel axes) onto a grid of ``shape``.
+    """Volume-average ``field`` (leading channel axes kept) onto a grid of ``shape``.
+
+    See :func:`fem.resample.resample_cells`.
 
     Parameters
     ----------
@@ -60,20 +67,10 @@ def resample_cells(field: np.ndarray, shape: Sequence[int]) -> np.ndarray:
     ndarray of float64
         Shape ``(..., *shape)``.
     """
-    shape = tuple(int(s) for s in shape)
-    out = np.asarray(field, dtype=np.float64)
-    d = len(shape)
-    if out.ndim < d:
-        raise SurrogateError(f"a field of shape {out.shape} has fewer than {d} grid axes")
-    lead = out.ndim - d
-    for ax, n_out in enumerate(shape):
-        axis = lead + ax
-        n_in = out.shape[axis]
-        if n_in == n_out:
-            continue
-        W = overlap_weights(n_in, n_out)
-        out = np.moveaxis(np.tensordot(out, W, axes=([axis], [1])), -1, axis)
-    return out
+    try:
+        return _fem.resample_cells(field, shape)
+    except FemError as exc:
+        raise SurrogateError(str(exc)) from None
 
 
 def to_canonical(fields: np.ndarray, shape: Sequence[int] = CANONICAL_SHAPE) -> np.ndarray:

@@ -12,6 +12,7 @@ Every key, with its default (relative paths are relative to the config file)::
     designs_per_round = 3          # designs sent to the lab per round (<= promote)
     out = "campaigns"
     storage = "journal"            # journal file in the campaign folder, "journal:PATH", or an RDB URL
+                                   # without a password (loop.campaign.secrets says where it comes from)
 
     [cost]                         # the TO cost (fem.optimize.Settings: cost, n, A, B, E_id)
     kind = "lin"
@@ -473,6 +474,11 @@ def _storage(top: _Table, base: Path) -> str:
             raise top.fail("storage", "= 'journal:' needs a file path, e.g. 'journal:optuna.journal'")
         return f"journal:{(base / path).resolve()}"
     if re.match(r"^[a-z][a-z0-9+]*://", value):
+        from loop.campaign.secrets import redact, url_password
+
+        if url_password(value) is not None:  # campaign.json and the workers' record keep the config
+            raise top.fail("storage", f"= {redact(value)!r} holds a password; drop it from the URL and give it by "
+                                      "GRIPFORGE_DB_PASSWORD, PGPASSWORD, ~/.pgpass or --storage-secret FILE")
         return value
     raise top.fail("storage", f"= {value!r}; give 'journal', 'journal:PATH' or an RDB URL such as "
                               "'sqlite:///campaign.db' or 'postgresql://user@host/db'")

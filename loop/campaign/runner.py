@@ -28,15 +28,24 @@ One round ``k``:
    :func:`surrogate.workflow.retrain` on the campaign's store and archive).
 
 Resume: trials found RUNNING whose worker is gone (its process died, or an
-earlier session of this process raised) are told FAIL with ``fail_reason``
-and ``final = False``, and their parameters are enqueued again
-(``retry_of``); the re-asked trial lands in the same run folder and resumes
-its checkpoint. A ``KeyboardInterrupt`` does the same at once. Steps 4-6 run
+earlier session of this process raised; for a worker on another machine: its
+heartbeat stopped for ``stale_after_s``, :mod:`loop.campaign.heartbeat`) are
+told FAIL with ``fail_reason`` and ``final = False``, and their parameters
+are enqueued again (``retry_of``); the re-asked trial lands in the same run
+folder and resumes its checkpoint (on the same machine). A ``KeyboardInterrupt`` does the same at once. Steps 4-6 run
 under the campaign lock and record their results before the round's status
 moves on (:mod:`loop.campaign.state`), so no finished step is repeated and a
 lab round once imported is not imported again. Several workers on one
 machine may run ``campaign run`` at once: trials are shared through the
 storage; steps 4-6 are done by whichever worker holds the lock.
+
+Several machines: with an RDB storage shared by workers
+(:mod:`loop.campaign.worker`), ``campaign run`` is the coordinator: it
+publishes the campaign and each round's status and scorer in the study
+``<name>/campaign`` (:mod:`loop.campaign.record`), uploads every trial's run
+folder and each surrogate version it scores with to the artifact store
+(:mod:`loop.campaign.artifacts`), and fetches the workers' run folders
+before promotion and seeding.
 """
 
 from __future__ import annotations
@@ -49,11 +58,14 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from loop.campaign.config import CampaignConfig
 from loop.campaign.state import CampaignPaths, check_config
 from loop.errors import LoopError
+
+if TYPE_CHECKING:
+    from loop.campaign.record import ClusterOptions
 
 __all__ = ["Campaign", "CampaignResult", "run_campaign"]
 
@@ -61,6 +73,9 @@ __all__ = ["Campaign", "CampaignResult", "run_campaign"]
 MAX_CONSECUTIVE_ERRORS = 3
 #: A RUNNING trial without a worker attribute is stale only after this long (s).
 UNCLAIMED_GRACE_S = 60.0
+#: The environment variable that names this machine in trial records (default: the host name). Give each
+#: container its own where containers share a host name but not a process table.
+ENV_HOST = "GRIPFORGE_WORKER_HOST"
 
 
 @dataclass
@@ -73,10 +88,10 @@ class CampaignResult:
     message: str
 
 
-def run_campaign(cfg: CampaignConfig, log: Callable[[str], None] | None = print, poll_s: float = 2.0
-                 ) -> CampaignResult:
+def run_campaign(cfg: CampaignConfig, log: Callable[[str], None] | None = print, poll_s: float = 2.0,
+                 options: ClusterOptions | None = None) -> CampaignResult:
     """Run or resume a campaign until its last round is done (or a rig round waits for logs)."""
-    return Campaign(cfg, log, poll_s).run()
+    return Campaign(cfg, log, poll_s, options).run()
 
 
 def _trial_states() -> Any:
@@ -95,19 +110,29 @@ class Campaign:
         Receives one line per event; None is silent.
     poll_s : float
         Sleep between checks while other workers finish the round's trials.
+    options : ClusterOptions, optional
+        Staleness timeout, artifact store, database secret and retries (:mod:`loop.campaign.record`).
     """
 
-    def __init__(self, cfg: CampaignConfig, log: Callable[[str], None] | None = print, poll_s: float = 2.0) -> None:
+    def __init__(self, cfg: CampaignConfig, log: Callable[[str], None] | None = print, poll_s: float = 2.0,
+                 options: ClusterOptions | None = None) -> None:
         import psutil
+
+        from loop.campaign.heartbeat import StaleWatch
+        from loop.campaign.record import ClusterOptions
 
         self.cfg = cfg
         self.paths = CampaignPaths(cfg.campaign_dir)
         self.say = log or (lambda _line: None)
         self.poll_s = poll_s
+        self.options = options or ClusterOptions()
         self.session = uuid.uuid4().hex
-        self.worker = {"host": socket.gethostname(), "pid": os.getpid(),
+        self.worker = {"host": os.environ.get(ENV_HOST) or socket.gethostname(), "pid": os.getpid(),
                        "started": psutil.Process().create_time(), "session": self.session}
         self._storage: Any = None
+        self._artifacts: Any = None
+        self._record: Any = None
+        self.watch = StaleWatch(self.options.stale_after_s)
         self._errors = 0
 
     @property
@@ -115,8 +140,24 @@ class Campaign:
         if self._storage is None:
             from loop.campaign.storage import open_storage
 
-            self._storage = open_storage(self.cfg.storage_spec())
+            self._storage = open_storage(self.cfg.storage_spec(), self.options.storage_secret, self.options.retry,
+                                         self.say)
         return self._storage
+
+    @property
+    def artifacts_spec(self) -> str | None:
+        """The artifact store: ``--artifacts``, else ``<campaign>/artifacts`` for an RDB storage, else none."""
+        if self.options.artifacts:
+            return self.options.artifacts
+        return None if self.cfg.storage_spec().startswith("journal:") else str(self.paths.root / "artifacts")
+
+    @property
+    def artifact_store(self) -> Any:
+        if self._artifacts is None and self.artifacts_spec is not None:
+            from loop.campaign.artifacts import open_artifact_store
+
+            self._artifacts = open_artifact_store(self.artifacts_spec)
+        return self._artifacts
 
     @property
     def objectives(self) -> tuple:
@@ -136,6 +177,53 @@ class Campaign:
             else:
                 now = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
                 atomic_write_json(self.paths.config_file, {"config": resolved, "created": now, **_provenance()})
+        self.publish()
+
+    # --- the record workers read (loop.campaign.record) -------------------------------------
+    def publish(self, **attrs: Any) -> None:
+        """Publish the campaign for workers (first call), then the given record attributes (``state``, ``round``)."""
+        from loop.campaign.record import publish_campaign
+
+        if self._record is None:
+            spec = None if self.artifacts_spec is None else str(self.artifacts_spec)
+            self._record = publish_campaign(self.storage, self.cfg, self.options, spec, self.worker)
+        for key, value in attrs.items():
+            self._record.set_user_attr(key, value)
+
+    def publish_round(self, k: int, status: str) -> None:
+        """Round ``k``'s status for workers, with its scorer (a surrogate version goes to the artifact store)."""
+        if self._record is None:
+            self.publish()
+        info = dict(self.paths.round(k).get("scorer") or {})
+        if info.get("kind") == "surrogate" and self.artifact_store is not None:
+            from loop.campaign.acquisition import measured_values
+            from loop.campaign.artifacts import upload_folder
+
+            uploaded = self._record.user_attrs.get("registry") or {}
+            if info["version"] not in uploaded:
+                uploaded[info["version"]] = upload_folder(self.artifact_store, self.paths.registry / info["version"],
+                                                          self._record)
+                self._record.set_user_attr("registry", uploaded)
+            measured = measured_values(self.paths.store, self.objectives, self.cfg.lab.durability_cycles)
+            info["best"] = {o.name: max((v[o.name] for v in measured.values() if o.name in v), default=0.0)
+                            for o in self.objectives}
+            info["artifact"] = uploaded[info["version"]]
+        self.publish(round={"k": k, "status": status, "scorer": info})
+
+    def fetch_folders(self, trials: list) -> int:
+        """Bring the run folders of trials evaluated on other machines in from the artifact store; how many."""
+        from loop.campaign.artifacts import fetch_folder
+
+        n = 0
+        for t in trials:
+            artifact, rel = t.user_attrs.get("artifact"), t.user_attrs.get("run_dir")
+            if not artifact or not rel or (self.paths.root / rel / "result.json").is_file():
+                continue
+            if self.artifact_store is None:
+                raise LoopError(f"trial {t.number}'s run folder is in an artifact store; give campaign run "
+                                "--artifacts (the store the workers upload to)")
+            n += fetch_folder(self.artifact_store, artifact, self.paths.root / rel)
+        return n
 
     def run(self) -> CampaignResult:
         """Every round not done yet, in order."""
@@ -149,7 +237,9 @@ class Campaign:
                 msg = (f"{cfg.name}: round {k} waits for its lab logs; put them in the inbox and run "
                        f"gripforge campaign run {cfg.source} again")
                 self.say(msg)
+                self.publish(state="waiting")
                 return CampaignResult(cfg, k - 1, True, msg)
+        self.publish(state="done")
         msg = f"{cfg.name}: {cfg.rounds} round(s) done; campaign folder {self.paths.root}"
         self.say(msg)
         return CampaignResult(cfg, cfg.rounds, False, msg)
@@ -160,7 +250,12 @@ class Campaign:
         study = self.round_study(k)
         if k > 1:
             self.seed_study(k, study, scorer)
+        self.publish(state="running")
+        self.publish_round(k, "trials")
+        study = self.round_study(k)  # the sampler's seed decided right before the first ask, as it sees others
         self.run_trials(k, study, scorer)
+        self.publish_round(k, "closed")
+        self.fetch_folders(self._finished_asked(study))
         with self.paths.locked():
             rec = self.paths.round(k)
             if rec["status"] == "trials":
@@ -231,6 +326,7 @@ class Campaign:
                 past += [(j, t) for t in old.get_trials(deepcopy=False, states=(TS.COMPLETE,))
                          if t.user_attrs.get("origin") == "asked"]
             past = [(j, t) for j, t in past if f"r{j:02d}#{t.number}" not in have]
+            self.fetch_folders([t for _, t in past])
             scores = scorer.score([self.paths.root / t.user_attrs["run_dir"] for _, t in past])
             keep = ("genome", "fidelity", "design_id", "run_dir", "to", "round")
             for (j, t), sc in zip(past, scores, strict=True):
@@ -255,8 +351,8 @@ class Campaign:
             return (_dt.datetime.now() - start).total_seconds() < UNCLAIMED_GRACE_S
         if w.get("session") == self.session:
             return True
-        if w.get("host") != self.worker["host"]:
-            return True  # another machine's worker: nothing to check it by
+        if w.get("host") != self.worker["host"]:  # another machine's worker: its heartbeat (loop.campaign.heartbeat)
+            return not self.watch.stale(t._trial_id, t.user_attrs.get("heartbeat"))
         if w.get("pid") == os.getpid():
             return False  # an earlier session of this very process
         try:
@@ -285,42 +381,60 @@ class Campaign:
                 if self._alive(t):
                     continue
                 w = t.user_attrs.get("worker") or {}
-                reason = (f"interrupted: worker pid {w.get('pid')} on {w.get('host')} stopped while the trial was "
-                          f"running; found at {_dt.datetime.now(_dt.UTC).isoformat(timespec='seconds')} and re-asked")
+                now = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+                asked = t.user_attrs.get("origin") == "asked" and not t.user_attrs.get("surplus")
+                if isinstance(w, dict) and w and w.get("host") != self.worker["host"]:
+                    reason = (f"stale: worker pid {w.get('pid')} on {w.get('host')} sent no heartbeat for "
+                              f"{self.options.stale_after_s:g} s (last {t.user_attrs.get('heartbeat')}); "
+                              f"found at {now}")
+                else:
+                    reason = (f"interrupted: worker pid {w.get('pid')} on {w.get('host')} stopped while the trial "
+                              f"was running; found at {now}")
+                reason += " and re-asked" if asked else "; never claimed, not re-asked"
                 try:
-                    self._fail(study, t._trial_id, t.number, reason, final=False)
+                    self._fail(study, t._trial_id, t.number, reason, final=not asked)
                 except (RuntimeError, ValueError):  # finished meanwhile
                     continue
-                self._requeue(k, study, t)
+                self.watch.forget(t._trial_id)
+                if asked:
+                    self._requeue(k, study, t)
                 n += 1
-                self.say(f"  round {k}: trial {t.number} was interrupted; marked failed and re-asked")
+                word = "found stale" if reason.startswith("stale") else "was interrupted"
+                self.say(f"  round {k}: trial {t.number} {word}; marked failed{' and re-asked' if asked else ''}")
         return n
 
     def run_trials(self, k: int, study: Any, scorer: Any) -> None:
         """Ask and evaluate until round ``k`` has ``trials_per_round`` finished trials."""
-        TS = _trial_states()
         target = self.cfg.trials_per_round
         while True:
             self.recover_stale(k, study)
-            trials = study.get_trials(deepcopy=False)
-            asked = [t for t in trials if t.user_attrs.get("origin") == "asked" and not t.user_attrs.get("surplus")]
-            done = [t for t in asked if t.state == TS.COMPLETE or (t.state == TS.FAIL and t.user_attrs.get("final"))]
-            if len(done) >= target:
+            step = self.next_step(study, target)
+            if step == "done":
                 return
-            running = [t for t in asked if t.state == TS.RUNNING]
-            waiting = [t for t in trials if t.state == TS.WAITING]
-            if waiting or len(done) + len(running) < target:
+            if step == "ask":
                 self.evaluate_trial(k, study, scorer, target)
             else:
                 time.sleep(self.poll_s)
 
-    def evaluate_trial(self, k: int, study: Any, scorer: Any, target: int) -> None:
-        """Ask one trial, run its design at the screening level (open loop: full), score it, tell."""
-        from loop.campaign.evaluate import design_id, run_design
-        from loop.campaign.space import suggest_design
-
+    def next_step(self, study: Any, target: int) -> str:
+        """``'done'`` (the round has its trials), ``'ask'`` (one more may be asked) or ``'wait'`` (others run)."""
         TS = _trial_states()
-        cfg = self.cfg
+        trials = study.get_trials(deepcopy=False)
+        asked = [t for t in trials if t.user_attrs.get("origin") == "asked" and not t.user_attrs.get("surplus")]
+        done = [t for t in asked if t.state == TS.COMPLETE or (t.state == TS.FAIL and t.user_attrs.get("final"))]
+        if len(done) >= target:
+            return "done"
+        running = [t for t in asked if t.state == TS.RUNNING]
+        waiting = [t for t in trials if t.state == TS.WAITING]
+        return "ask" if waiting or len(done) + len(running) < target else "wait"
+
+    def evaluate_trial(self, k: int, study: Any, scorer: Any, target: int) -> None:
+        """Ask one trial, run its design at the screening level (open loop: full), score it, tell.
+
+        While the trial runs, a :class:`~loop.campaign.heartbeat.Heartbeat` beats its ``heartbeat`` attribute;
+        with an artifact store its run folder is uploaded before the tell (user attribute ``artifact``).
+        """
+        TS = _trial_states()
         trial = study.ask()
         trial.set_user_attr("worker", self.worker)
         attrs = trial.user_attrs
@@ -336,6 +450,19 @@ class Campaign:
                 self._fail(study, trial._trial_id, trial.number, "surplus: the round had its trials", final=True,
                            surplus=True)
                 return
+        from loop.campaign.heartbeat import Heartbeat
+
+        with Heartbeat(self.storage, trial._trial_id, self.options.heartbeat_s, self.say):
+            self._run_trial(k, study, scorer, trial)
+
+    def _run_trial(self, k: int, study: Any, scorer: Any, trial: Any) -> None:
+        """The TO, score and tell of an asked trial (see :meth:`evaluate_trial`)."""
+        from optuna.exceptions import UpdateFinishedTrialError
+
+        from loop.campaign.evaluate import design_id, run_design
+        from loop.campaign.space import suggest_design
+
+        cfg = self.cfg
         try:
             design = suggest_design(trial, cfg.space)
             fid = cfg.full if cfg.open_loop else cfg.screening
@@ -355,12 +482,19 @@ class Campaign:
                 return
             scores = scorer.score([run_dir])[0]
             trial.set_user_attr("scores", scores.as_dict(self.objectives))
+            if self.artifact_store is not None:  # the run folder, for the coordinator and the archive
+                from loop.campaign.artifacts import upload_folder
+
+                trial.set_user_attr("artifact", upload_folder(self.artifact_store, run_dir, trial))
             study.tell(trial, list(scores.values))
             self._errors = 0
             word = "reused" if outcome.reused else f"{outcome.status} in {outcome.seconds:.1f} s"
             vals = ", ".join(f"{v:.4g}" for v in scores.values)
             self.say(f"  trial {trial.number}: {did} ({design.genome.n_layers} layer(s)) {word}; "
                      f"{scorer.label} = {vals}")
+        except UpdateFinishedTrialError:  # failed meanwhile by the coordinator (no heartbeat in time) and re-asked
+            self._errors = 0
+            self.say(f"  trial {trial.number}: was marked failed by another process meanwhile; its result is dropped")
         except KeyboardInterrupt:
             self._fail(study, trial._trial_id, trial.number, "interrupted (KeyboardInterrupt); re-asked", final=False)
             self._requeue(k, study, _frozen(study, trial.number))

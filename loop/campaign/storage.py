@@ -7,7 +7,12 @@ Storage specs (``CampaignConfig.storage_spec``):
   append-only log guarded by a file lock, safe for several worker processes
   on one machine. The default, in the campaign folder.
 * an RDB URL (``sqlite:///campaign.db``, ``postgresql://user@host/db``, ...):
-  ``optuna.storages.RDBStorage``.
+  ``optuna.storages.RDBStorage`` behind Optuna's trial cache, wrapped in
+  :class:`loop.campaign.retry.RetryingStorage` (a database restart is
+  retried with backoff), with the password from the environment or a file
+  (:mod:`loop.campaign.secrets`) passed to the driver apart from the URL and
+  pre-ping on pooled connections. Opening is retried too (the server may be
+  starting; several processes may create Optuna's tables at once).
 
 Studies: one per round, ``<name>/r<kk>`` (its objective is the scorer of that
 round, so values told in one study are comparable), and ``<name>/full`` for
@@ -18,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import warnings
+from collections.abc import Callable
 from typing import Any
 
 from loop.errors import LoopError
@@ -32,8 +38,20 @@ def _optuna() -> Any:
     return optuna
 
 
-def open_storage(spec: str) -> Any:
-    """The Optuna storage of a spec (``journal:PATH`` or an RDB URL)."""
+def open_storage(spec: str, secret_file: str | None = None, retry: Any = None,
+                 say: Callable[[str], None] | None = None) -> Any:
+    """The Optuna storage of a spec (``journal:PATH`` or an RDB URL).
+
+    Parameters
+    ----------
+    spec : str
+    secret_file : str, optional
+        A file with the database password (``--storage-secret``; :mod:`loop.campaign.secrets`).
+    retry : loop.campaign.retry.RetryPolicy, optional
+        Backoff of the RDB storage's calls (default :class:`~loop.campaign.retry.RetryPolicy`).
+    say : callable, optional
+        Receives a line per retry (URLs redacted).
+    """
     optuna = _optuna()
     if spec.startswith("journal:"):
         from pathlib import Path
@@ -46,10 +64,52 @@ def open_storage(spec: str) -> Any:
             return JournalStorage(JournalFileBackend(str(path)))
         except ImportError:  # Optuna 3
             return optuna.storages.JournalStorage(optuna.storages.JournalFileStorage(str(path)))
+    return _open_rdb(spec, secret_file, retry, say)
+
+
+def _with_driver(url: str) -> str:
+    """``postgresql://`` with the driver that is installed: SQLAlchemy 2.1 defaults to psycopg 3, the project
+    depends on psycopg2 (``postgresql+psycopg2://``); a URL naming its driver is left as it is."""
+    import importlib.util
+
+    scheme, sep, rest = url.partition("://")
+    if scheme not in ("postgresql", "postgres") or not sep:
+        return url
+    if importlib.util.find_spec("psycopg") is None and importlib.util.find_spec("psycopg2") is not None:
+        return f"postgresql+psycopg2://{rest}"
+    return url
+
+
+def _open_rdb(spec: str, secret_file: str | None, retry: Any, say: Callable[[str], None] | None) -> Any:
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from loop.campaign.retry import RetryingStorage, RetryPolicy, call_with_retry, is_permanent, is_transient
+    from loop.campaign.secrets import redact, resolve_credentials
+
+    optuna = _optuna()
+    creds = resolve_credentials(_with_driver(spec), secret_file)
+    policy = retry or RetryPolicy()
+    races = [0]
+
+    def opening(exc: BaseException) -> bool:  # down or starting; or other processes creating the tables meanwhile
+        if is_transient(exc):
+            return True
+        races[0] += 1
+        return isinstance(exc, SQLAlchemyError) and not is_permanent(exc) and races[0] <= 5
+
     try:
-        return optuna.storages.RDBStorage(spec)
+        rdb = call_with_retry(optuna.storages.RDBStorage, creds.url, engine_kwargs=creds.engine_kwargs(),
+                              policy=policy, what="opening the storage", say=say, transient=opening)
     except Exception as exc:  # bad URL, missing driver, unreachable server: one line for the user
-        raise LoopError(f"storage {spec!r}: cannot open it ({type(exc).__name__}: {exc})") from None
+        text = redact(str(exc).strip().splitlines()[0] if str(exc).strip() else "", creds.password)
+        raise LoopError(f"storage {creds.redacted!r}: cannot open it ({type(exc).__name__}: {text})") from None
+    try:
+        from optuna.storages._cached_storage import _CachedStorage  # what optuna.create_study puts around an RDB
+
+        inner: Any = _CachedStorage(rdb)
+    except ImportError:
+        inner = rdb
+    return RetryingStorage(inner, policy, say)
 
 
 def round_study_name(name: str, k: int) -> str:
