@@ -274,6 +274,21 @@ def to_jsonable(obj: Any, where: str = "value") -> Any:
     raise FemError(f"{where}: cannot write a {type(obj).__name__} as JSON; convert it to numbers or str first")
 
 
+def json_safe(value: Any) -> Any:
+    """A copy of ``value`` (dicts, lists, tuples, numbers) with every non-finite float replaced by None.
+
+    JSON has no NaN or Infinity; a failed run's cost (NaN) or an unstrained gripper's life (inf) is
+    stored as ``null``.
+    """
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def atomic_write_json(path: PathLike, obj: Any) -> Path:
     """Write ``obj`` as JSON (indent 2, sorted keys, trailing newline) atomically.
 

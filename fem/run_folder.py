@@ -27,7 +27,7 @@ import numpy as np
 
 from fem.analysis import Model
 from fem.geometry.voxels import material_occupancy
-from fem.io import append_csv_row, atomic_save_npz, atomic_write_json
+from fem.io import append_csv_row, atomic_save_npz, atomic_write_json, json_safe
 from fem.plots import plot_convergence, plot_design_slices
 from fem.sealing import check_sealing
 from fem.vtk import write_grid_vti
@@ -142,5 +142,5 @@ def write_run(out_dir: str | Path, model: Model, design, settings, x_init: np.nd
         "seconds": design.seconds, "seconds_per_iteration": design.seconds / max(design.iterations, 1),
         "seed": settings.seed, "versions": package_versions(),
     }
-    atomic_write_json(out / "result.json", result)
+    atomic_write_json(out / "result.json", json_safe(result))  # a run that failed at once has a NaN cost
     return out

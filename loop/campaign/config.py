@@ -14,7 +14,7 @@ Every key, with its default (relative paths are relative to the config file)::
     storage = "journal"            # journal file in the campaign folder, "journal:PATH", or an RDB URL
                                    # without a password (loop.campaign.secrets says where it comes from)
 
-    [cost]                         # the TO cost (fem.optimize.Settings: cost, n, A, B, E_id)
+    [cost]                         # the TO cost (fem.optimize.Settings: cost, n, A, B, E_id, penalty_weight)
     kind = "lin"
     n = 1.0
 
@@ -94,7 +94,7 @@ OBJECTIVE_KINDS = ("force", "robust", "durable")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 _TOP = {"name", "description", "seed", "mode", "rounds", "trials_per_round", "promote", "designs_per_round", "out",
         "storage", "cost", "optimize", "fidelity", "space", "sampler", "acquisition", "surrogate", "lab", "selection"}
-_COST_KEYS = {"kind": "cost", "n": "n", "A": "A", "B": "B", "E_id": "E_id"}
+_COST_KEYS = {"kind": "cost", "n": "n", "A": "A", "B": "B", "E_id": "E_id", "penalty_weight": "penalty_weight"}
 _SAMPLER_OPTIONS = {
     "tpe": {"n_startup_trials", "n_ei_candidates", "multivariate", "group", "constant_liar", "consider_endpoints",
             "prior_weight"},

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 from loop.errors import LoopError
@@ -63,15 +62,9 @@ def cmd_import(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
-def _finite_or_none(record: dict) -> dict:
-    """JSON-safe copy of a design report: an infinite float (``cycles_to_failure`` of a gripper that
-    never strains) becomes None."""
-    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in record.items()}
-
-
 def cmd_emulate(args: argparse.Namespace) -> int:
     """Answer a plan with the virtual lab; writes the log and a summary JSON beside it."""
-    from fem.io import atomic_write_json
+    from fem.io import atomic_write_json, json_safe
     from loop.lab.plan import read_plan
     from loop.lab.schema import write_log
     from loop.lab.virtual import emulate
@@ -87,8 +80,7 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     write_log(out, table)
     atomic_write_json(out.with_name(out.name + ".summary.json"), {
         "plan": str(plan_path), "seed": args.seed, "config": cfg.as_dict(),
-        "designs": [_finite_or_none({k: v for k, v in r.__dict__.items() if k != "pose_force_N"})
-                    for r in reports]})
+        "designs": [json_safe({k: v for k, v in r.__dict__.items() if k != "pose_force_N"}) for r in reports]})
     print(f"emulated {table.num_rows} grasps of plan {plan[0]['plan_id']} (seed {args.seed}) -> {out}")
     for r in reports:
         rows = [x for x in table.to_pylist() if x["design_id"] == r.design_id]

@@ -51,8 +51,13 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
+from scipy.sparse import identity
 
+from fem.errors import FemError
 from loop.errors import LoopError
+
+#: Weak elastic foundation of a mechanism's stiffness matrix, relative to its largest diagonal entry.
+FOUNDATION_RATIO = 1e-9
 
 __all__ = ["GripperMechanics", "Surface"]
 
@@ -120,6 +125,7 @@ class GripperMechanics:
         self.model = model = Model(scene, naive=True)
         self.timings: dict[str, float] = {"model_setup_s": time.perf_counter() - t0}
 
+        self.foundation = False  # True when the structure is a mechanism and needed a weak foundation
         self.fixed_support = self._support_dofs()
         self._keep_attached(g.to_flat(mm))
         self.element_material = g.to_flat(mm)[self.kept_elements]
@@ -178,7 +184,17 @@ class GripperMechanics:
         g, em = self.grid, self.model.elements
         K = assemble_coo(g.element_dofs[self.kept_elements], g.n_dofs, free, em.stiffness, self.element_modulus)
         solver = self._make_solver(DOUBLE, None, f"virtual lab {which} elasticity")
-        solver.prepare(K)
+        try:
+            solver.prepare(K)
+        except FemError:
+            # a mechanism: parts joined to the rest only along an edge or at a corner (or a support at one
+            # node) leave a zero pivot. Give every dof a weak foundation, FOUNDATION_RATIO of the largest
+            # diagonal entry: the loose part then shows as a huge compliance (it holds nothing) instead of
+            # stopping the whole plan.
+            K = K + FOUNDATION_RATIO * abs(K.diagonal()).max() * identity(K.shape[0], format="csr")
+            solver = self._make_solver(DOUBLE, None, f"virtual lab {which} elasticity (weak foundation)")
+            solver.prepare(K)
+            self.foundation = True
         return solver
 
     def _solve(self, solver, rhs: np.ndarray, what: str) -> np.ndarray:

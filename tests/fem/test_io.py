@@ -238,3 +238,14 @@ def test_atomic_write_with_keeps_old_file_on_failure(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["f.step"]
     atomic_write_with(target, lambda tmp: tmp.write_bytes(b"new"))
     assert target.read_bytes() == b"new"
+
+
+def test_json_safe_stores_non_finite_numbers_as_null(tmp_path):
+    from fem.io import atomic_write_json, json_safe
+
+    data = {"cost": float("nan"), "life": float("inf"), "ok": 1.5, "nested": [{"x": -float("inf")}, 2], "s": "a"}
+    with pytest.raises(FemError, match="NaN or Infinity"):
+        atomic_write_json(tmp_path / "bad.json", data)
+    path = atomic_write_json(tmp_path / "good.json", json_safe(data))
+    assert json.loads(path.read_text()) == {"cost": None, "life": None, "ok": 1.5, "nested": [{"x": None}, 2],
+                                            "s": "a"}

@@ -274,3 +274,35 @@ def test_cli_emulate_summary_stores_an_endless_life_as_null(archive, tmp_path, m
     assert cli.main(["lab", "emulate", str(plan), "--designs", str(archive.root)]) == 0
     summary = json.loads((tmp_path / "plan.log.parquet.summary.json").read_text())
     assert summary["designs"][0]["cycles_to_failure"] is None
+
+
+def test_a_zero_pivot_gets_a_weak_foundation_instead_of_stopping_the_plan(monkeypatch):
+    """PARDISO stops at a zero pivot when the thresholded structure is a mechanism (two designs of the 100-design
+    surrogate set did); the lab then factors K + 1e-9 max(diag K) I. The first factorisation is made to fail as
+    PARDISO did there."""
+    import fem.linsolve
+    from fem.errors import FemError
+
+    scene = scene_from_dict(block(shape=(2, 3, 6)))
+    sound = GripperMechanics(scene, np.ones(scene.grid.shape, dtype=int))
+    real = fem.linsolve.make_solver
+    calls = {"n": 0}
+
+    def make_solver(*args, **kwargs):
+        solver = real(*args, **kwargs)
+        prepare = solver.prepare
+
+        def failing_once(K):
+            calls["n"] += 1
+            if calls["n"] == 1:
+                raise FemError("PARDISO phase 22 failed: zero pivot")
+            return prepare(K)
+
+        solver.prepare = failing_once
+        return solver
+
+    monkeypatch.setattr(fem.linsolve, "make_solver", make_solver)  # imported by GripperMechanics at build time
+    patched = GripperMechanics(scene, np.ones(scene.grid.shape, dtype=int))
+    assert patched.foundation and not sound.foundation
+    # on a sound structure the foundation changes nothing visible
+    assert np.allclose(patched.u1, sound.u1, rtol=1e-6, atol=1e-12 * np.abs(sound.u1).max())
