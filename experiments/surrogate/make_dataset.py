@@ -3,7 +3,7 @@
 Usage (from the repository root; resumable, a re-run skips finished work)::
 
     python experiments/surrogate/make_dataset.py [--out runs/surrogate-dataset] [--workers 2]
-                                                 [--designs-per-set 20] [--max-iter 60] [--no-retrain]
+                                                 [--designs-per-set 20] [--max-iter 40] [--no-retrain]
 
 Steps
 -----
