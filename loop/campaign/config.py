@@ -26,6 +26,9 @@ Every key, with its default (relative paths are relative to the config file)::
     max_iter = 40
     [fidelity.full]                # optional (default: the screening level): promoted designs
     scene = "../scenes/gripper.toml"
+    # level = "4mm"                # a named fidelity level (fem.fidelity: 2d, 4mm, 2mm, 1mm) built from
+                                   # `scene` as its 3D base; its iteration cap unless max_iter is given
+    # pressure = "darcy"           # with level: "darcy" (default) or "fixed" (the sealed-membrane load)
 
     [space]                        # loop.campaign.space.SearchSpace
     layers = [1, 4]
@@ -165,13 +168,28 @@ class Fidelity:
     name: str
     scene_path: Path
     settings: Any  # fem.optimize.Settings
+    level: str | None = None
+    pressure: str | None = None
+
+    def load_scene(self) -> Any:
+        """The scene of this level: ``scene_path`` itself, or fidelity level ``level`` built from it as base."""
+        from fem.fidelity import level_scene_dict
+        from fem.scene import load_scene, scene_from_dict
+
+        if self.level is None:
+            return load_scene(self.scene_path)
+        return scene_from_dict(level_scene_dict(self.level, self.scene_path, self.pressure))
+
+    def identity(self) -> dict[str, Any]:
+        """What names the level in a run folder's digest: the level and pressure model, when given."""
+        return {} if self.level is None else {"level": self.level, "pressure": self.pressure or "darcy"}
 
     def as_dict(self) -> dict[str, Any]:
         import hashlib
 
         digest = hashlib.sha256(self.scene_path.read_bytes()).hexdigest() if self.scene_path.is_file() else None
         return {"name": self.name, "scene": str(self.scene_path), "scene_sha256": digest,
-                "settings": self.settings.as_dict()}
+                "level": self.level, "pressure": self.pressure, "settings": self.settings.as_dict()}
 
 
 @dataclass(frozen=True)
@@ -287,7 +305,8 @@ class CampaignConfig:
     @property
     def two_levels(self) -> bool:
         """True when promoted designs are re-optimised on another level than the trials."""
-        return self.full.scene_path != self.screening.scene_path or self.full.settings != self.screening.settings
+        return (self.full.scene_path != self.screening.scene_path or self.full.settings != self.screening.settings
+                or self.full.identity() != self.screening.identity())
 
     def storage_spec(self) -> str:
         """The storage: an RDB URL, or ``journal:<absolute path>``."""
@@ -353,15 +372,50 @@ def _fidelities(top: _Table, base: Path, seed: int) -> tuple[Fidelity, Fidelity]
         if name not in fid.data:
             continue
         t = fid.sub(name)
-        t.check({"scene"} | level_keys)
+        t.check({"scene", "level", "pressure"} | level_keys)
         scene = (base / t.get("scene", str)).resolve()
         if not scene.is_file():
             raise t.fail("scene", f"= {t.data['scene']!r}: {scene} does not exist")
-        values = {**common, **{k: v for k, v in t.data.items() if k != "scene"}, "seed": seed}
-        levels[name] = Fidelity(name, scene, _settings(values, f"fidelity.{name}", top.src))
+        lv, pressure = _level(t, name, scene)
+        values = {**common, **{k: v for k, v in t.data.items() if k not in ("scene", "level", "pressure")},
+                  "seed": seed}
+        if lv is not None and "max_iter" not in values:
+            values["max_iter"] = lv.max_iter
+        settings = _settings(values, f"fidelity.{name}", top.src)
+        if pressure == "fixed" and settings.cost in ("lin", "exp"):
+            raise t.fail("pressure", f"= 'fixed' has no Darcy model, so cost {settings.cost!r} (an energy-loss "
+                         "penalty) is undefined; use [cost] kind = 'unpen' or 'compliance', or pressure = 'darcy'")
+        levels[name] = Fidelity(name, scene, settings, None if lv is None else lv.name, pressure)
     screening = levels["screening"]
     full = levels.get("full") or replace(screening, name="full")
     return screening, full
+
+
+def _level(t: _Table, name: str, scene: Path) -> tuple[Any, str | None]:
+    """The named fidelity level of ``[fidelity.<name>]`` (None when it names none) and its pressure model.
+
+    The level is built from ``scene`` as its 3D base, here once, so that a wrong base or level fails
+    when the config is read rather than in the first trial. The lab tests the full level's designs
+    on the 3D gripper, so that level must be 3D.
+    """
+    from fem.errors import FemError
+    from fem.fidelity import LEVELS, PRESSURE_MODELS, get_level, level_scene_dict
+
+    if "level" not in t.data:
+        if "pressure" in t.data:
+            raise t.fail("pressure", "needs a level (pressure models belong to fem.fidelity levels); add level = "
+                         f"one of {list(LEVELS)}")
+        return None, None
+    lv = get_level(t.choice("level", tuple(LEVELS)))
+    pressure = t.choice("pressure", PRESSURE_MODELS, None) if "pressure" in t.data else None
+    if name == "full" and lv.dimension != 3:
+        raise t.fail("level", f"= {lv.name!r}: the lab tests the full level's designs on the 3D gripper; choose a "
+                     "3D level (4mm, 2mm or 1mm) for fidelity.full, and 2d for fidelity.screening only")
+    try:
+        level_scene_dict(lv.name, scene, pressure)
+    except FemError as exc:
+        raise t.fail("scene", f"= {t.data['scene']!r} cannot be the base of level {lv.name!r}: {exc}") from None
+    return lv, pressure
 
 
 def _sampler(top: _Table, open_loop: bool, n_objectives: int) -> SamplerConfig:

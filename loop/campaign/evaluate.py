@@ -62,16 +62,16 @@ def _file_digest(path: Path) -> str:
 def design_id(fidelity: Fidelity, params: Mapping[str, Any]) -> str:
     """The run-folder name of trial parameters on a fidelity level (see the module docstring)."""
     blob = json.dumps({"params": dict(params), "scene": _file_digest(fidelity.scene_path),
-                       "settings": fidelity.settings.as_dict()}, sort_keys=True, default=str)
+                       "settings": fidelity.settings.as_dict(), **fidelity.identity()}, sort_keys=True, default=str)
     return f"{PREFIX[fidelity.name]}-{hashlib.sha256(blob.encode()).hexdigest()[:12]}"
 
 
 @lru_cache(maxsize=8)
-def _scene(path: Path, limits: tuple[tuple[str, float], ...]) -> Any:
-    """The scene of ``path`` with the volume limits of the named materials replaced (cached)."""
-    from fem.scene import load_scene, scene_from_dict
+def _scene(fidelity: Fidelity, limits: tuple[tuple[str, float], ...]) -> Any:
+    """The scene of ``fidelity`` with the volume limits of the named materials replaced (cached)."""
+    from fem.scene import scene_from_dict
 
-    scene = load_scene(path)
+    scene = fidelity.load_scene()
     if not limits:
         return scene
     raw = json.loads(json.dumps(scene.raw))
@@ -143,12 +143,12 @@ def run_design(fidelity: Fidelity, design: TrialDesign, run_dir: str | Path, ori
         if result:
             return RunOutcome(run_dir.name, run_dir, str(result.get("status")), str(result.get("reason", "")),
                               _metrics(result), True, 0.0)
-        scene = _scene(fidelity.scene_path, tuple(sorted(design.limits.items())))
+        scene = _scene(fidelity, tuple(sorted(design.limits.items())))
         settings = fidelity.settings if design.cost_n is None else replace(fidelity.settings, n=design.cost_n)
         x0 = np.stack(initial_design(design.genome, scene.grid.shape, scene.limits))
         atomic_write_text(run_dir / "genome.json", design.genome.to_json(indent=2) + "\n")
         atomic_write_json(run_dir / "campaign.json", {**dict(origin), "level": fidelity.name,
-                                                      "scene": str(fidelity.scene_path),
+                                                      "scene": str(fidelity.scene_path), **fidelity.identity(),
                                                       "cost_n": design.cost_n, "limits": design.limits})
         model = Model(scene)
         result_design = fem_optimize.optimize(scene, x0, settings, out_dir=run_dir, progress=False, model=model)

@@ -120,7 +120,7 @@ def _fidelity(name: str, data: dict, text: str, folder: Path) -> Any:
         settings = Settings.from_dict(dict(data["settings"]), f"fidelity.{name}")
     except (FemError, TypeError) as exc:
         raise LoopError(f"the published config's fidelity.{name}: {exc}; update this worker's gripforge") from None
-    return Fidelity(name, path, settings)
+    return Fidelity(name, path, settings, data.get("level"), data.get("pressure"))
 
 
 def worker_config(record: dict, root: Path, storage_label: str) -> Any:

@@ -104,6 +104,12 @@ BAD = [
     (_prepend("mode = 'open_loop'"), "trials_per_round = 3, promote = 2"),
     (_replace("max_iter = 3\ncheckpoint_every", "max_iters = 3\ncheckpoint_every"), "unknown key(s) ['max_iters']"),
     (_replace('scene = "full.toml"', 'scene = "nowhere.toml"'), "fidelity.full.scene"),
+    (_replace('scene = "full.toml"', 'scene = "full.toml"\nlevel = "3mm"'), "fidelity.full.level = '3mm'"),
+    (_replace('scene = "full.toml"', 'scene = "full.toml"\nlevel = "2d"'), "choose a 3D level (4mm, 2mm or 1mm)"),
+    (_replace('scene = "full.toml"', 'scene = "full.toml"\npressure = "fixed"'),
+     "fidelity.full.pressure needs a level"),
+    (_replace('scene = "screen.toml"', 'scene = "screen.toml"\nlevel = "4mm"\npressure = "fixed"'),
+     "fidelity.screening.pressure = 'fixed' has no Darcy model, so cost 'lin'"),
 ]
 
 
