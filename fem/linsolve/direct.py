@@ -1,4 +1,4 @@
-"""Direct sparse solvers: MKL PARDISO when present, SciPy's SuperLU otherwise.
+r"""Direct sparse solvers: MKL PARDISO when present, SciPy's SuperLU otherwise.
 
 A direct factor is robust to any stiffness contrast (crisp 0/1 designs with
 ``E_min = 1e-9 E``) and serves every right-hand side of an analysis: the
@@ -13,6 +13,17 @@ Precision (PARDISO only):
 * ``'auto'``: single while the refinement needs at most ``max_refine``
   iterations, then double for the rest of the run (badly conditioned,
   crisp late iterates), and double at once if the float32 factor breaks down.
+
+Polishing: a solve whose normwise backward error is still above ``tol`` gets
+up to ``polish`` steps of iterative refinement with the same factor,
+:math:`x \leftarrow x + \hat A^{-1} (b - A x)` (for a float32 factor the
+correction is itself PCG-refined to ``refine_tol``), before it is reported as
+failed. A factor that is sound but slightly inexact (PARDISO's pivot
+perturbation, a float32 refinement stopped by the relative residual while the
+backward error is just above ``tol``) is so corrected for the price of a
+product with ``A`` and a substitution; a broken factor still fails. Measured:
+a paper-mesh run (CPPN start, iteration 229 of 300) failed with a backward
+error of 1.07e-10 against 1e-10 before this step.
 """
 
 from __future__ import annotations
@@ -46,13 +57,19 @@ class DirectSolver(LinearSolver):
         Residual tolerance of the float64 refinement of a float32 factor.
     max_refine : int
         Refinement iterations above which ``'auto'`` turns to double.
+    polish : int
+        Iterative-refinement steps a solve may take while its backward error is above ``tol``
+        (see the module docstring); 0 reports the first substitution as it is.
     """
 
     name = "direct"
 
     def __init__(self, backend: str = "auto", tol: float = 1e-10, precision: str = "auto",
-                 refine_tol: float = 1e-8, max_refine: int = 6) -> None:
+                 refine_tol: float = 1e-8, max_refine: int = 6, polish: int = 3) -> None:
         super().__init__(tol)
+        if not isinstance(polish, int) or isinstance(polish, bool) or polish < 0:
+            raise FemError(f"direct solver polish must be a non-negative integer (refinement steps), got {polish!r}")
+        self.polish = polish
         if precision not in ("double", "single", "auto"):
             raise FemError(f"direct solver precision must be 'double', 'single' or 'auto', got {precision!r}")
         if backend not in ("auto", "pardiso", "superlu"):
@@ -109,6 +126,18 @@ class DirectSolver(LinearSolver):
             self._pardiso.factor(A)
 
     def _solve(self, b: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, int]:
+        x, iterations = self._substitute(b, x0)
+        for _ in range(self.polish):
+            r = b - self.A @ x
+            if self._accuracy(x, b, r)[0] <= self.tol:
+                break
+            dx, steps = self._substitute(r, None)
+            x = x + dx
+            iterations += max(steps, 1)
+        return x, iterations
+
+    def _substitute(self, b: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, int]:
+        """One solve with the factor: a substitution, or PCG refinement of the float32 factor."""
         if self._pardiso is None:
             return self._lu.solve(b), 0
         if not self._single:

@@ -135,3 +135,36 @@ def test_auto_precision_keeps_serving_the_current_matrix_after_deciding_to_switc
     solver.prepare(A)
     x3, info3 = solver.solve(b)
     assert solver.name == "direct:pardiso" and info3.iterations == 0 and info3.converged
+
+
+@pytest.mark.parametrize("precision", ["double", "single"])
+def test_a_slightly_inexact_factor_is_polished_to_the_tolerance_and_a_bad_one_still_fails(precision) -> None:
+    import scipy.sparse as sp
+
+    from fem.linsolve import make_solver
+
+    n = 300
+    A = sp.diags([-np.ones(n - 1), 2.0 * np.ones(n) + 1e-2, -np.ones(n - 1)], [-1, 0, 1], format="csr")
+    b = np.random.default_rng(1).standard_normal(n)
+    exact = np.linalg.solve(A.toarray(), b)
+    results = {}
+    for polish, rel in ((0, 1e-6), (3, 1e-6), (3, 0.9)):
+        solver = make_solver(("direct", {"precision": precision, "polish": polish, "refine_tol": 1e-3}))
+        solver.prepare((A + rel * sp.diags(A.diagonal())).tocsr())  # the factor of a perturbed matrix ...
+        solver.A = A  # ... serving the true one, as a sound but inexact factor would
+        results[polish, rel] = solver.solve(b)
+    rough, info = results[0, 1e-6]
+    assert not info.converged and "backward error" in info.reason
+    x, info = results[3, 1e-6]
+    assert info.converged and info.iterations >= 1
+    error = np.abs(x - exact).max() / np.abs(exact).max()
+    assert error < 1e-7 and error < 1e-3 * np.abs(rough - exact).max() / np.abs(exact).max()
+    x, info = results[3, 0.9]  # a factor of a matrix twice as stiff on the diagonal: polishing cannot rescue it
+    assert not info.converged and "backward error" in info.reason
+
+
+def test_polish_must_be_a_non_negative_integer() -> None:
+    from fem.linsolve import make_solver
+
+    with pytest.raises(FemError, match="polish must be a non-negative integer"):
+        make_solver(("direct", {"polish": -1}))

@@ -582,19 +582,28 @@ def test_grid_with_every_pressure_node_prescribed_says_so(shape: list) -> None:
 
 @pytest.mark.parametrize("case", ["grey-3d-3mat", "pocket-emin1e-9", "island-emin1e-6", "thin-2d"])
 def test_single_precision_factor_agrees_with_double(case: str) -> None:
-    """A float32 factor refined in float64 reproduces SE, D, EL and every gradient to 1e-6."""
+    """A float32 factor refined in float64 reproduces SE, D, EL and every gradient to 1e-6.
+
+    The refinement stops at a relative residual ``refine_tol``, so the forward error is bounded by
+    the condition number times it: the floating island (crisp, E_min = 1e-6, held only by the void)
+    agreed to 1.8e-10 in ten isolated runs at the default 1e-8, but to 2.3e-6 in one run of the whole
+    suite (the CG stopped just under the tolerance), so it is refined to 1e-10 here, which bounds its
+    error far below 1e-6.
+    """
+    solver = SINGLE
     if case == "grey-3d-3mat":
         d, make = _gripper(3, 3, shape=[5, 4, 8]), lambda g: _grey(g, 3, seed=13)
     elif case == "pocket-emin1e-9":
         d, make = _gripper(3, shape=SHAPES[3], sealed_sides=True, emin_ratio=1e-9), _pocket
     elif case == "island-emin1e-6":
         d, make = _gripper(2, shape=[20, 20], emin_ratio=1e-6), _island
+        solver = ("direct", {"precision": "single", "refine_tol": 1e-10})
     else:
         d, make = _gripper(2, shape=[40, 1]), _grey
         d["pressure"][0]["where"] = "xmax"
     ref_model = _model(d)
     x = make(ref_model.grid)
-    ref, single = ref_model.evaluate(x), _model(d, SINGLE).evaluate(x)
+    ref, single = ref_model.evaluate(x), _model(d, solver).evaluate(x)
     assert ref.converged and single.converged, single.reason
     assert any(s["method"].endswith(":single") for s in single.solves)
     for name, f in VALUES.items():
