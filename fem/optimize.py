@@ -30,6 +30,9 @@ With ``out_dir`` the loop writes a checkpoint every ``checkpoint_every``
 iterations (atomically); calling ``optimize`` again on the same folder with
 the same scene and settings resumes from it and ends with the same design as
 an uninterrupted run (for the own MMA: NLopt drives its own loop and restarts).
+A run that stopped at its iteration cap continues when called again with a
+larger ``max_iter`` (``gripforge optimize ... --max-iter N`` on the same
+folder), to the design an uninterrupted run with that cap ends with.
 """
 
 from __future__ import annotations
@@ -184,7 +187,13 @@ class Design:
 
 
 def _fingerprint(scene: Scene, settings: Settings, x0: np.ndarray) -> str:
-    blob = json.dumps({"scene": scene.raw, "settings": settings.as_dict()}, sort_keys=True, default=str)
+    """What a checkpoint must match to be resumed: scene, settings and start, but not the iteration cap.
+
+    ``max_iter`` only decides when the loop stops, so a run that reached its cap continues with a
+    larger one (:meth:`_Loop.load`) to the design an uninterrupted run with that cap ends with.
+    """
+    fields = {k: v for k, v in settings.as_dict().items() if k != "max_iter"}
+    blob = json.dumps({"scene": scene.raw, "settings": fields}, sort_keys=True, default=str)
     h = hashlib.sha256(blob.encode())
     h.update(np.ascontiguousarray(x0).tobytes())
     return h.hexdigest()[:16]
@@ -246,6 +255,8 @@ class _Loop:
                 self.mma.load_state_dict({k[4:]: data[k] for k in data.files if k.startswith("mma_")})
                 finished = json.loads(str(data["finished"]))
                 self.finished = tuple(finished) if finished else None
+                if self.finished and self.finished[0] == "max_iter" and self.iteration < self.settings.max_iter:
+                    self.finished = None  # stopped by a smaller cap: continue to the new one
         except (OSError, KeyError, ValueError):
             return False
         return True

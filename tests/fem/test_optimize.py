@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import json
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -387,6 +388,24 @@ def test_resume_from_a_checkpoint_continues_the_same_run(tmp_path: Path, monkeyp
     assert resumed.initial_cost == ref.initial_cost
     assert resumed.cost_value == ref.cost_value
     assert resumed.cost == ref.cost
+
+
+def test_a_run_that_reached_its_cap_continues_with_a_larger_one(tmp_path: Path) -> None:
+    scene = scene_from_dict(small_gripper(2, 1))
+    x0 = scene.uniform_design()
+    settings = Settings(cost="lin", max_iter=7, checkpoint_every=3, change_tol=1e-9)
+    ref = optimize(scene, x0, settings, progress=False)
+    out = tmp_path / "run"
+    short = optimize(scene, x0, replace(settings, max_iter=4), out_dir=out, progress=False)
+    assert (short.status, short.iterations) == ("max_iter", 4)
+    longer = optimize(scene, x0, settings, out_dir=out, progress=False)
+    assert (longer.status, longer.iterations) == (ref.status, 7)
+    np.testing.assert_array_equal(longer.x, ref.x)
+    assert [h["cost"] for h in longer.history] == [h["cost"] for h in ref.history]
+    # a smaller cap than the iterations done leaves the finished run as it is
+    again = optimize(scene, x0, replace(settings, max_iter=5), out_dir=out, progress=False)
+    assert again.iterations == 7
+    np.testing.assert_array_equal(again.x, ref.x)
 
 
 def test_rerunning_a_finished_run_folder_does_not_change_its_result(tmp_path: Path) -> None:
