@@ -29,10 +29,16 @@ know the Darcy model's energy scale:
   (``r_1 = 1``): the least loss the Darcy model allows on the scene;
 * linear penalty: ``B = (EL_0 - E_id) / (w |phi_unpen,0|)``, so that at the
   initial design the penalty weighs ``w`` times the unpenalised cost;
-* exponential penalty: ``B = (EL_0 - E_id) / 4`` and ``A = w |phi_unpen,0| / e^4``:
-  the penalty also starts at ``w |phi_unpen,0|`` but falls by ``e^-4``
-  once the loss reaches ``E_id``, and grows as steeply as the paper intends
-  while the design leaks.
+* exponential penalty: ``B = (EL_0 - E_id) / 4`` and ``A = w |phi_unpen,0| / 4``:
+  at ``EL = E_id`` its slope ``A / B`` equals the linear penalty's ``1 / B``,
+  so a nearly sealed design is pushed to seal exactly as hard as with
+  ``phi_lin``; while the design leaks the slope grows as ``e^{(EL - E_id) / B}``
+  (54 times the linear one at ``EL_0``), as steeply as the paper intends.
+  The first rule, ``A = w |phi_unpen,0| / e^4`` (the same penalty as the linear
+  one at the start), left the slope at sealing 14 times weaker than the linear
+  one: 2 of 20 exponential designs (n = 1, 4 mm, 150 iterations) were airtight
+  against 19 of 20 linear ones; of the set's first four designs 1 was airtight
+  with the first rule and 4 with this one.
 
 ``EL_0`` and ``phi_unpen,0`` are taken at a reference design: the scene's
 uniform design in :func:`fem.optimize.optimize`, so that all starts on one
@@ -155,7 +161,7 @@ class CostFunction:
             b = self.B if self.B is not None else span / scale
             return replace(self, B=b, E_id=e_id)
         b = self.B if self.B is not None else span / _EXP_SPAN
-        a = self.A if self.A is not None else scale / math.exp(_EXP_SPAN)
+        a = self.A if self.A is not None else scale / _EXP_SPAN
         return replace(self, A=a, B=b, E_id=e_id)
 
     def value_and_gradient(self, ev: Evaluation) -> tuple[float, np.ndarray]:

@@ -136,15 +136,19 @@ def test_auto_B_of_phi_lin_makes_the_penalty_weigh_w_times_phi_unpen_at_the_star
     assert start_runs["lin"].initial_cost == pytest.approx((w - 1) * abs(phi0), rel=1e-9)
 
 
-def test_auto_A_B_of_phi_exp_make_the_penalty_weigh_w_times_phi_unpen_at_the_start(start_runs: dict) -> None:
-    ev0, cost = start_runs["ev0"], start_runs["exp"].cost
+def test_auto_A_B_of_phi_exp_match_the_linear_slope_at_sealing(start_runs: dict) -> None:
+    ev0, cost, lin = start_runs["ev0"], start_runs["exp"].cost, start_runs["lin"].cost
     w = cost.penalty_weight
     phi0 = cost.unpenalised(ev0)
-    assert cost.A * math.exp((ev0.energy_loss - cost.E_id) / cost.B) == pytest.approx(w * abs(phi0), rel=1e-12)
-    # the documented rule: B = (EL_0 - E_id) / 4, A = w |phi_unpen,0| / e^4
+    # the documented rule: B = (EL_0 - E_id) / 4, A = w |phi_unpen,0| / 4
     assert cost.B == pytest.approx((ev0.energy_loss - cost.E_id) / 4.0, rel=1e-12)
-    assert cost.A == pytest.approx(w * abs(phi0) / math.exp(4.0), rel=1e-12)
-    assert start_runs["exp"].initial_cost == pytest.approx((w - 1) * abs(phi0), rel=1e-9)
+    assert cost.A == pytest.approx(w * abs(phi0) / 4.0, rel=1e-12)
+    # d(penalty)/d(EL) at EL = E_id: A / B for the exponential, 1 / B for the linear penalty
+    assert cost.A / cost.B == pytest.approx(1.0 / lin.B, rel=1e-12)
+    # at the start the exponential penalty is e^4 / 4 times the linear one, and so is its slope e^4 times
+    penalty0 = cost.A * math.exp((ev0.energy_loss - cost.E_id) / cost.B)
+    assert penalty0 == pytest.approx(math.exp(4.0) / 4.0 * w * abs(phi0), rel=1e-12)
+    assert start_runs["exp"].initial_cost == pytest.approx(penalty0 - abs(phi0), rel=1e-9)
 
 
 def test_penalty_weight_scales_the_automatic_B(start_runs: dict) -> None:
