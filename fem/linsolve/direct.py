@@ -12,7 +12,8 @@ Precision (PARDISO only):
   to the tolerance, warm-started from the previous solution when given;
 * ``'auto'``: single while the refinement needs at most ``max_refine``
   iterations, then double for the rest of the run (badly conditioned,
-  crisp late iterates), and double at once if the float32 factor breaks down.
+  crisp late iterates), and double at once if the float32 factor breaks down
+  or its refinement does not converge.
 
 Polishing: a solve whose normwise backward error is still above ``tol`` gets
 up to ``polish`` steps of iterative refinement with the same factor,
@@ -34,7 +35,7 @@ import scipy.sparse.linalg as spla
 
 from fem.errors import FemError
 from fem.linsolve import pardiso
-from fem.linsolve.base import LinearSolver
+from fem.linsolve.base import LinearSolver, SolveInfo
 from fem.linsolve.refine import block_pcg
 
 
@@ -84,6 +85,7 @@ class DirectSolver(LinearSolver):
         self.max_refine = max_refine
         self._single = self.precision in ("single", "auto")
         self._switch_pending = False  # 'auto' turns to double at the next matrix
+        self._refine_failure: str | None = None
         self._norm_a: float | None = None
         self._pardiso = pardiso.Pardiso(single=self._single) if backend == "pardiso" else None
         self._lu = None
@@ -144,8 +146,25 @@ class DirectSolver(LinearSolver):
             return self._pardiso.solve(b), 0
         cols = b[:, None] if b.ndim == 1 else b
         start = None if x0 is None else (x0[:, None] if x0.ndim == 1 else x0)
-        x, iterations, ok = block_pcg(self.A, cols, self._pardiso.solve, self.refine_tol,
-                                    max(4 * self.max_refine, 20), start)
-        if self.precision == "auto" and (iterations > self.max_refine or not ok):
+        maxiter = max(4 * self.max_refine, 20)
+        x, iterations, ok = block_pcg(self.A, cols, self._pardiso.solve, self.refine_tol, maxiter, start)
+        if not ok and self.precision == "auto":  # this factor cannot serve this matrix: double from now on
+            self._use_double()
+            self._pardiso.factor(self.A)
+            return self._pardiso.solve(b), iterations
+        if not ok:
+            self._refine_failure = (f"the float32 factor's refinement missed refine_tol {self.refine_tol:.1e} in "
+                                    f"{maxiter} iterations (a badly conditioned system: use precision 'auto' or "
+                                    "'double')")
+        elif self.precision == "auto" and iterations > self.max_refine:
             self._switch_pending = True  # from the next matrix on: this factor still serves this matrix
         return (x[:, 0] if b.ndim == 1 else x), iterations
+
+    def solve(self, b: np.ndarray, x0: np.ndarray | None = None) -> tuple[np.ndarray, SolveInfo]:
+        """:meth:`LinearSolver.solve`; a float32 refinement that missed ``refine_tol`` is reported as not converged
+        (the normwise backward error alone can pass a badly conditioned system's inaccurate solution)."""
+        self._refine_failure = None
+        x, info = super().solve(b, x0)
+        if self._refine_failure is not None and info.converged:
+            info.converged, info.reason = False, self._refine_failure
+        return x, info

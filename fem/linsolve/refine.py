@@ -32,7 +32,8 @@ def block_pcg(
     apply_m : callable
         ``apply_m(R)`` returns ``M R`` for a block ``R`` of shape ``(n, j)``.
     tol : float
-        Stop a column when ``||b - A x|| <= tol ||b||``.
+        Stop a column when ``||b - A x|| <= tol ||b||``, checked on the true residual (the
+        recursive one only says when to check).
     maxiter : int
     x0 : array, shape (n, k), optional
         Starting guess (warm start).
@@ -55,19 +56,30 @@ def block_pcg(
     z[:, active] = apply_m(r[:, active])
     p = z.copy()
     rz = np.einsum("ij,ij->j", r, z)
+    restart = np.zeros(b.shape[1], dtype=bool)
     for it in range(1, maxiter + 1):
         idx = np.nonzero(active)[0]
         ap = A @ p[:, idx]
         alpha = rz[idx] / np.einsum("ij,ij->j", p[:, idx], ap)
         x[:, idx] += alpha * p[:, idx]
         r[:, idx] -= alpha * ap
-        done = np.linalg.norm(r[:, idx], axis=0) <= target[idx]
-        active[idx[done]] = False
+        done = idx[np.linalg.norm(r[:, idx], axis=0) <= target[idx]]
+        if done.size:
+            # the recursive residual drifts from b - A x (an inexact preconditioner, a badly
+            # conditioned A): a column is done when its true residual is small; otherwise its
+            # residual is replaced by the true one and its search direction restarted
+            true = b[:, done] - A @ x[:, done]
+            small = np.linalg.norm(true, axis=0) <= target[done]
+            active[done[small]] = False
+            r[:, done[~small]] = true[:, ~small]
+            restart[done[~small]] = True
         if not active.any():
             return x, it, True
         idx = np.nonzero(active)[0]
         z[:, idx] = apply_m(r[:, idx])
         rz_new = np.einsum("ij,ij->j", r[:, idx], z[:, idx])
-        p[:, idx] = z[:, idx] + (rz_new / rz[idx]) * p[:, idx]
+        beta = np.where(restart[idx], 0.0, rz_new / rz[idx])
+        p[:, idx] = z[:, idx] + beta * p[:, idx]
         rz[idx] = rz_new
+        restart[idx] = False
     return x, maxiter, False

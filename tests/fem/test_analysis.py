@@ -168,3 +168,37 @@ def test_polish_must_be_a_non_negative_integer() -> None:
 
     with pytest.raises(FemError, match="polish must be a non-negative integer"):
         make_solver(("direct", {"polish": -1}))
+
+
+def test_block_pcg_stops_on_the_true_residual_not_the_drifted_recursive_one() -> None:
+    """A float32 Cholesky as preconditioner on a badly conditioned SPD matrix (condition 1e6).
+
+    At tol 1e-12 the recursive residual reaches the tolerance while the true residual stalls at
+    about 1.5e-11 (the attainable accuracy): PCG must say so rather than report convergence.
+    """
+    import scipy.linalg as sl
+    import scipy.sparse as sp
+
+    from fem.linsolve.refine import block_pcg
+
+    rng = np.random.default_rng(0)
+    n = 200
+    q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    a = (q * np.logspace(-6, 0, n)) @ q.T
+    a = (a + a.T) / 2
+    chol = np.linalg.cholesky(a).astype(np.float32)
+
+    def m(r):
+        y = sl.solve_triangular(chol, r.astype(np.float32), lower=True)
+        return sl.solve_triangular(chol.T, y, lower=False).astype(np.float64)
+
+    b = rng.standard_normal((n, 2))
+    for tol in (1e-12, 1e-9):
+        x, _, ok = block_pcg(sp.csr_matrix(a), b, m, tol, 200)
+        true = np.linalg.norm(b - a @ x, axis=0) / np.linalg.norm(b, axis=0)
+        if ok:
+            assert true.max() <= tol
+        else:
+            assert tol == 1e-12 and true.max() < 1e-10  # the floor, honestly reported as missed
+    x, _, ok = block_pcg(sp.csr_matrix(a), b, m, 1e-9, 200)
+    assert ok

@@ -26,6 +26,8 @@ Facts these tests pin down (the reasons are in the docstrings):
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 
@@ -580,35 +582,56 @@ def test_grid_with_every_pressure_node_prescribed_says_so(shape: list) -> None:
 # --- single versus double precision -----------------------------------------------------
 
 
-@pytest.mark.parametrize("case", ["grey-3d-3mat", "pocket-emin1e-9", "island-emin1e-6", "thin-2d"])
-def test_single_precision_factor_agrees_with_double(case: str) -> None:
-    """A float32 factor refined in float64 reproduces SE, D, EL and every gradient to 1e-6.
-
-    The refinement stops at a relative residual ``refine_tol``, so the forward error is bounded by
-    the condition number times it: the floating island (crisp, E_min = 1e-6, held only by the void)
-    agreed to 1.8e-10 in ten isolated runs at the default 1e-8, but to 2.3e-6 in one run of the whole
-    suite (the CG stopped just under the tolerance), so it is refined to 1e-10 here, which bounds its
-    error far below 1e-6.
-    """
-    solver = SINGLE
+def _precision_case(case: str) -> tuple[dict, Callable]:
     if case == "grey-3d-3mat":
-        d, make = _gripper(3, 3, shape=[5, 4, 8]), lambda g: _grey(g, 3, seed=13)
-    elif case == "pocket-emin1e-9":
-        d, make = _gripper(3, shape=SHAPES[3], sealed_sides=True, emin_ratio=1e-9), _pocket
-    elif case == "island-emin1e-6":
-        d, make = _gripper(2, shape=[20, 20], emin_ratio=1e-6), _island
-        solver = ("direct", {"precision": "single", "refine_tol": 1e-10})
-    else:
-        d, make = _gripper(2, shape=[40, 1]), _grey
-        d["pressure"][0]["where"] = "xmax"
+        return _gripper(3, 3, shape=[5, 4, 8]), lambda g: _grey(g, 3, seed=13)
+    if case == "pocket-emin1e-9":
+        return _gripper(3, shape=SHAPES[3], sealed_sides=True, emin_ratio=1e-9), _pocket
+    if case == "island-emin1e-6":
+        return _gripper(2, shape=[20, 20], emin_ratio=1e-6), _island
+    d = _gripper(2, shape=[40, 1])
+    d["pressure"][0]["where"] = "xmax"
+    return d, _grey
+
+
+def _agree(ev, ref) -> None:
+    for name, f in VALUES.items():
+        assert _rel(f(ev), f(ref)) < 1e-6, name
+        assert _grad_rel(ev.gradients[name], ref.gradients[name]) < 1e-6, name
+
+
+@pytest.mark.parametrize("case", ["grey-3d-3mat", "pocket-emin1e-9", "thin-2d"])
+def test_single_precision_factor_agrees_with_double(case: str) -> None:
+    """A float32 factor refined in float64 reproduces SE, D, EL and every gradient to 1e-6."""
+    d, make = _precision_case(case)
     ref_model = _model(d)
     x = make(ref_model.grid)
-    ref, single = ref_model.evaluate(x), _model(d, solver).evaluate(x)
+    ref, single = ref_model.evaluate(x), _model(d, SINGLE).evaluate(x)
     assert ref.converged and single.converged, single.reason
     assert any(s["method"].endswith(":single") for s in single.solves)
-    for name, f in VALUES.items():
-        assert _rel(f(single), f(ref)) < 1e-6, name
-        assert _grad_rel(single.gradients[name], ref.gradients[name]) < 1e-6, name
+    _agree(single, ref)
+
+
+def test_a_floating_island_in_single_precision_is_accurate_or_says_it_is_not() -> None:
+    """The badly conditioned case (crisp, E_min = 1e-6, a block held only by the void).
+
+    In one run of the whole suite its float32 refinement reported convergence while SE was off by
+    2e-5: CG's recursive residual had drifted from the true one (``block_pcg`` now checks the true
+    residual). So single precision either agrees with double or reports that it missed
+    ``refine_tol``; ``'auto'`` (the default) then refactors in double and always agrees.
+    """
+    d, make = _precision_case("island-emin1e-6")
+    ref_model = _model(d)
+    x = make(ref_model.grid)
+    ref = ref_model.evaluate(x)
+    single = _model(d, SINGLE).evaluate(x)
+    if single.converged:
+        _agree(single, ref)
+    else:
+        assert "missed refine_tol" in single.reason
+    auto = _model(d, AUTO).evaluate(x)
+    assert auto.converged, auto.reason
+    _agree(auto, ref)
 
 
 def test_unknown_precision_is_rejected_by_name() -> None:
