@@ -72,7 +72,11 @@ class Pardiso:
         self._iparm = np.zeros(64, dtype=np.int32)
         self._iparm[0] = 1  # user-supplied iparm
         self._iparm[1] = 2  # nested dissection (METIS) ordering
-        self._iparm[7] = 2  # iterative refinement steps
+        # No iterative refinement inside PARDISO: the caller refines (PCG on a float32 factor, polishing of a
+        # solve above its tolerance: fem.linsolve.direct). PARDISO's own steps cost a substitution each on every
+        # solve; on the paper mesh the elastic solve took 0.46-0.57 s without them, 0.85-1.05 s with 2, in the
+        # same number of PCG iterations and with results equal to 1e-12.
+        self._iparm[7] = 0
         self._iparm[9] = 8  # pivot perturbation 1e-8
         self._iparm[27] = 1 if single else 0  # single-precision factor
         self._iparm[34] = 1  # zero-based indices
