@@ -7,7 +7,8 @@ Backends
     absent). Options: ``backend`` ('auto' | 'pardiso' | 'superlu'), ``tol``
     (normwise backward error check, default 1e-10), ``precision`` ('auto' (default), 'double', 'single'
     : a float32 factor refined by CG in float64), ``refine_tol`` (1e-8),
-    ``max_refine`` (6), ``polish`` (3: refinement steps while the backward error is above ``tol``).
+    ``max_refine`` (6), ``polish`` (3: refinement steps while the backward error is above ``tol``),
+    ``retry_single`` (10: matrices in double after which 'auto' tries the float32 factor again).
 ``'amg'``
     pyamg smoothed-aggregation preconditioned CG with the rigid-body modes as
     near-nullspace. Options: ``tol`` (1e-8), ``maxiter`` (500), ``strength``
@@ -30,7 +31,7 @@ __all__ = ["AMGSolver", "DirectSolver", "LinearSolver", "SolveInfo", "SolverOpti
            "rigid_body_modes"]
 
 _DIRECT_DEFAULTS = {"backend": "auto", "tol": 1e-10, "precision": "auto", "refine_tol": 1e-8, "max_refine": 6,
-                    "polish": 3}
+                    "polish": 3, "retry_single": 10}
 _AMG_DEFAULTS = {"tol": 1e-8, "maxiter": 500, "strength": ("symmetric", {"theta": 0.0}), "reuse": "auto",
                  "rebuild_factor": 1.5, "max_coarse": 1000}
 

@@ -11,9 +11,14 @@ Precision (PARDISO only):
   conjugate gradients in float64 preconditioned by it (:mod:`fem.linsolve.refine`)
   to the tolerance, warm-started from the previous solution when given;
 * ``'auto'``: single while the refinement needs at most ``max_refine``
-  iterations, then double for the rest of the run (badly conditioned,
-  crisp late iterates), and double at once if the float32 factor breaks down
-  or its refinement does not converge.
+  iterations, then double (badly conditioned, crisp iterates), and double at
+  once if the float32 factor breaks down or its refinement does not converge;
+  after ``retry_single`` matrices in double the float32 factor is tried again,
+  since one hard matrix says little about the next (a crisp late design of a
+  paper-mesh run refined in 3 float32 iterations: 4.1 s per analysis against
+  7.6 s in double, measured under load). A retry that fails costs at most a
+  float32 factorisation and its refinement on top of the double one, once per
+  ``retry_single`` matrices.
 
 Polishing: a solve whose normwise backward error is still above ``tol`` gets
 up to ``polish`` steps of iterative refinement with the same factor,
@@ -39,6 +44,13 @@ from fem.linsolve.base import LinearSolver, SolveInfo
 from fem.linsolve.refine import block_pcg
 
 
+def _count(value: object, name: str, what: str) -> int:
+    """``value`` as a non-negative integer option, or a :class:`FemError` naming it."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+        raise FemError(f"direct solver {name} must be a non-negative integer ({what}), got {value!r}")
+    return value
+
+
 class DirectSolver(LinearSolver):
     """Sparse Cholesky (PARDISO) or LU (SuperLU) factorisation.
 
@@ -61,16 +73,19 @@ class DirectSolver(LinearSolver):
     polish : int
         Iterative-refinement steps a solve may take while its backward error is above ``tol``
         (see the module docstring); 0 reports the first substitution as it is.
+    retry_single : int
+        ``'auto'``: after this many matrices factorised in double, try the float32 factor again
+        (0: double for the rest of the run).
     """
 
     name = "direct"
 
     def __init__(self, backend: str = "auto", tol: float = 1e-10, precision: str = "auto",
-                 refine_tol: float = 1e-8, max_refine: int = 6, polish: int = 3) -> None:
+                 refine_tol: float = 1e-8, max_refine: int = 6, polish: int = 3, retry_single: int = 10) -> None:
         super().__init__(tol)
-        if not isinstance(polish, int) or isinstance(polish, bool) or polish < 0:
-            raise FemError(f"direct solver polish must be a non-negative integer (refinement steps), got {polish!r}")
-        self.polish = polish
+        self.retry_single = _count(retry_single, "retry_single", "matrices")
+        self._double_matrices = 0
+        self.polish = _count(polish, "polish", "refinement steps")
         if precision not in ("double", "single", "auto"):
             raise FemError(f"direct solver precision must be 'double', 'single' or 'auto', got {precision!r}")
         if backend not in ("auto", "pardiso", "superlu"):
@@ -101,18 +116,27 @@ class DirectSolver(LinearSolver):
         den = np.where(den > 0, den, 1.0)
         return float(np.max(np.abs(r).max(axis=0) / den)), "backward error"
 
-    def _use_double(self) -> None:
+    def _use_precision(self, single: bool) -> None:
         if self._pardiso is not None:
             self._pardiso.release()
-        self._single = False
-        self._pardiso = pardiso.Pardiso(single=False)
-        self.name = "direct:pardiso"
+        self._single = single
+        self._pardiso = pardiso.Pardiso(single=single)
+        self.name = "direct:pardiso" + (":single" if single else "")
+        self._double_matrices = 0
+
+    def _use_double(self) -> None:
+        self._use_precision(False)
 
     def _setup(self, A: sp.csr_matrix) -> None:
         self._norm_a = None
         if self._switch_pending:
             self._switch_pending = False
             self._use_double()
+        elif (self.precision == "auto" and not self._single and self.retry_single
+              and self._double_matrices >= self.retry_single):
+            self._use_precision(True)  # a hard matrix passed: try the float32 factor again
+        if self._pardiso is not None and not self._single:
+            self._double_matrices += 1
         if self._pardiso is None:
             self._lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
             return

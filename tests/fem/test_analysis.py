@@ -202,3 +202,27 @@ def test_block_pcg_stops_on_the_true_residual_not_the_drifted_recursive_one() ->
             assert tol == 1e-12 and true.max() < 1e-10  # the floor, honestly reported as missed
     x, _, ok = block_pcg(sp.csr_matrix(a), b, m, 1e-9, 200)
     assert ok
+
+
+def test_auto_precision_tries_the_float32_factor_again_after_retry_single_matrices() -> None:
+    import scipy.sparse as sp
+
+    from fem.linsolve import make_solver
+
+    n = 200
+    hard = sp.diags([-np.ones(n - 1), 2.0 * np.ones(n) + 1e-3, -np.ones(n - 1)], [-1, 0, 1], format="csr")
+    easy = sp.diags([np.full(n, 2.0)], [0], format="csr")
+    solver = make_solver(("direct", {"precision": "auto", "max_refine": 1, "retry_single": 2}))
+    if not solver.name.endswith(":single"):
+        pytest.skip("the auto policy applies to PARDISO only")
+    names = []
+    for A in (hard, easy, easy, easy, hard, easy):
+        solver.prepare(A)
+        x, info = solver.solve(np.ones(n))
+        assert info.converged, info.reason
+        np.testing.assert_allclose(A @ x, np.ones(n), rtol=1e-8)
+        names.append(solver.name.endswith(":single"))
+    # hard needs refinement (double next), two matrices in double, then single again; and so on
+    assert names == [True, False, False, True, True, False]
+    with pytest.raises(FemError, match="retry_single must be a non-negative integer"):
+        make_solver(("direct", {"retry_single": -1}))
