@@ -113,6 +113,13 @@ class LinearSolver(ABC):
     @abstractmethod
     def _solve(self, b: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, int]: ...
 
+    #: Refinement steps :meth:`solve` may take with :meth:`_correct` while the accuracy check fails.
+    polish: int = 0
+
+    def _correct(self, r: np.ndarray) -> tuple[np.ndarray, int]:
+        """An approximate solution of ``A d = r`` and its iterations (backends with ``polish > 0``)."""
+        raise NotImplementedError
+
     def _accuracy(self, x: np.ndarray, b: np.ndarray, r: np.ndarray) -> tuple[float, str]:
         """The measure compared with ``tol`` and its name (``r = A x - b``): here the relative residual."""
         return relative_residual(self.A, x, b, r), "relative residual"
@@ -125,12 +132,20 @@ class LinearSolver(ABC):
         if not np.all(np.isfinite(b)):
             return np.full_like(b, np.nan), self._info(0, np.inf, 0.0, False, "right-hand side is not finite")
         x, iterations = self._solve(b, x0)
-        seconds = time.perf_counter() - t0
         if not np.all(np.isfinite(x)):
-            return x, self._info(iterations, np.inf, seconds, False, "solution is not finite")
+            return x, self._info(iterations, np.inf, time.perf_counter() - t0, False, "solution is not finite")
         r = self.A @ x - b
-        res = relative_residual(self.A, x, b, r)
         measure, what = self._accuracy(x, b, r)
+        for _ in range(self.polish):  # iterative refinement while the check fails (backends that can)
+            if measure <= self.tol:
+                break
+            dx, steps = self._correct(-r)
+            x = x + dx
+            iterations += max(steps, 1)
+            r = self.A @ x - b
+            measure, what = self._accuracy(x, b, r)
+        seconds = time.perf_counter() - t0
+        res = relative_residual(self.A, x, b, r)
         ok = measure <= self.tol
         reason = "" if ok else f"{what} {measure:.3e} above tolerance {self.tol:.1e}"
         return x, self._info(iterations, res, seconds, ok, reason)

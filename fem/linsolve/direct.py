@@ -152,15 +152,10 @@ class DirectSolver(LinearSolver):
             self._pardiso.factor(A)
 
     def _solve(self, b: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, int]:
-        x, iterations = self._substitute(b, x0)
-        for _ in range(self.polish):
-            r = b - self.A @ x
-            if self._accuracy(x, b, r)[0] <= self.tol:
-                break
-            dx, steps = self._substitute(r, None)
-            x = x + dx
-            iterations += max(steps, 1)
-        return x, iterations
+        return self._substitute(b, x0)
+
+    def _correct(self, r: np.ndarray) -> tuple[np.ndarray, int]:
+        return self._substitute(r, None)  # polishing (LinearSolver.solve): the same factor on the residual
 
     def _substitute(self, b: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, int]:
         """One solve with the factor: a substitution, or PCG refinement of the float32 factor."""
