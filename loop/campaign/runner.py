@@ -465,6 +465,16 @@ class Campaign:
         cfg = self.cfg
         try:
             design = suggest_design(trial, cfg.space)
+            twin = self._running_twin(study, trial)
+            if twin is not None:
+                self._fail(study, trial._trial_id, trial.number, f"surplus: the same genome as trial {twin}, which "
+                           "another process is optimising; re-drawn", final=True, surplus=True)
+                from loop.campaign.storage import make_sampler, sampler_seed
+
+                study.sampler = make_sampler(cfg.sampler.kind, cfg.sampler.options,
+                                             sampler_seed(cfg.seed, k, trial.number, self.session))
+                self.say(f"  trial {trial.number}: drew the genome trial {twin} is running; drawing again")
+                return
             fid = cfg.full if cfg.open_loop else cfg.screening
             did = design_id(fid, trial.params)
             run_dir = self.paths.run_dir(did)
@@ -507,6 +517,22 @@ class Campaign:
             if self._errors >= MAX_CONSECUTIVE_ERRORS:
                 raise LoopError(f"{cfg.name}: {self._errors} trials in a row raised an error, the last: {message}"
                                 ) from exc
+
+    @staticmethod
+    def _running_twin(study: Any, trial: Any) -> int | None:
+        """The number of another running trial with ``trial``'s parameters, if any.
+
+        Two processes that open a round at the same moment seed their samplers alike and may draw the same
+        genome; both would then optimise one run folder. Each process sets its parameters before it looks, so
+        of two such trials at least the one that looks second sees the other (both may, and both re-draw).
+        A twin that has finished is no hazard: its folder is reused.
+        """
+        TS = _trial_states()
+        params = trial.params
+        for t in study.get_trials(deepcopy=False, states=(TS.RUNNING,)):
+            if t.number != trial.number and t.params == params and not t.user_attrs.get("surplus"):
+                return t.number
+        return None
 
     # --- promotion and batch -------------------------------------------------------------
     def _finished_asked(self, study: Any) -> list:

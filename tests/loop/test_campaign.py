@@ -311,3 +311,32 @@ def test_two_workers_on_the_journal_storage_never_evaluate_a_trial_twice(tmp_pat
     assert len(done) == 4 and len({t.user_attrs["design_id"] for t in done}) == 4
     assert not study.get_trials(states=(TS.RUNNING, TS.WAITING))
     assert CampaignPaths(cfg.campaign_dir).read_rounds()[0]["status"] == "done"
+
+
+def test_a_trial_that_draws_the_genome_another_process_is_running_is_dropped_and_drawn_again(tmp_path, monkeypatch):
+    from loop.campaign.acquisition import PriorScorer
+    from loop.campaign.runner import Campaign
+    from loop.campaign.space import suggest_design
+
+    cfg = load_config(write_campaign(tmp_path, name="twin", rounds=1))
+    lines: list[str] = []
+    campaign = Campaign(cfg, log=lines.append)
+    campaign.start()
+    study = campaign.round_study(1)
+    other = study.ask()  # a second coordinator, seeded alike, is optimising this genome right now
+    suggest_design(other, cfg.space)
+    for key, value in {"origin": "asked", "round": 1, "worker": {"host": "h", "pid": 1, "started": 0.0}}.items():
+        other.set_user_attr(key, value)
+    study.enqueue_trial(dict(other.params))  # this process draws the same genome
+    calls: list[str] = []
+    _counting(monkeypatch, calls)
+    scorer = PriorScorer(cfg.acquisition)
+    campaign.evaluate_trial(1, study, scorer, cfg.trials_per_round)
+    (dropped,) = study.get_trials(states=(TS.FAIL,))
+    assert dropped.params == other.params and dropped.user_attrs["surplus"] is True and calls == []
+    assert f"same genome as trial {other.number}" in dropped.user_attrs["fail_reason"]
+    assert campaign.next_step(study, cfg.trials_per_round) == "ask"  # the dropped trial does not count
+    campaign.evaluate_trial(1, study, scorer, cfg.trials_per_round)
+    (done,) = study.get_trials(states=(TS.COMPLETE,))
+    assert done.params != other.params and len(calls) == 1 and calls[0] == done.user_attrs["design_id"]
+    assert any("drawing again" in line for line in lines)
