@@ -23,7 +23,10 @@ Steps
    ``OUT/logs/<round>.parquet``.
 4. **Report.** ``gripforge surrogate retrain`` with design-grouped 5-fold
    cross-validation of the deep ensemble against the paper's linear fit,
-   its report written to ``experiments/surrogate/acceptance/``.
+   its report written to ``--report`` (default ``experiments/surrogate/acceptance/`` with ``--from-sets``,
+   else ``acceptance-40it/``).
+
+With ``--from-sets`` step 1 is skipped and the designs are those of the given baseline set folders.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 SCENE = ROOT / "experiments" / "scenes" / "gripper_4mm.toml"
 REPORT = ROOT / "experiments" / "surrogate" / "acceptance"
+REPORT_40IT = ROOT / "experiments" / "surrogate" / "acceptance-40it"
 
 # (set name, cost, n, seed): the paper's five cost functions plus lin at n = 2
 SETS = (("unpen", "unpen", 1.0, 101), ("lin1", "lin", 1.0, 102),
@@ -59,14 +63,22 @@ def set_config(out: Path, name: str, cost: str, n: float, seed: int, designs: in
     return path
 
 
-def link_archive(out: Path, designs: int) -> dict[str, list[str]]:
-    """Link every finished run folder into ``OUT/designs``; return the design ids per round."""
+def link_archive(out: Path, designs: int, set_dirs: list[Path] | None = None) -> dict[str, list[str]]:
+    """Link every finished run folder into ``OUT/designs``; return the design ids per round.
+
+    The run folders are ``OUT/sets/4mm/<set>/design_<dd>`` (step 1), or those of the given set folders
+    (the baseline's ``runs/paper/4mm/lin``, say; design ids ``<folder name>-d<dd>``).
+    """
     archive = out / "designs"
     archive.mkdir(parents=True, exist_ok=True)
     rounds: dict[str, list[str]] = {"r01": [], "r02": []}
-    for name, *_ in SETS:
+    if set_dirs is None:
+        sets = [(name, out / "sets" / "4mm" / name) for name, *_ in SETS]
+    else:
+        sets = [(p.name, p) for p in set_dirs]
+    for name, folder in sets:
         for d in range(designs):
-            run = out / "sets" / "4mm" / name / f"design_{d:02d}"
+            run = folder / f"design_{d:02d}"
             if not (run / "result.json").is_file():
                 continue
             design_id = f"{name}-d{d:02d}"
@@ -90,19 +102,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--designs-per-set", type=int, default=20)
     parser.add_argument("--max-iter", type=int, default=40)
     parser.add_argument("--no-retrain", action="store_true")
-    parser.add_argument("--report", default=str(REPORT), help="folder of the retrain report")
+    parser.add_argument("--report", default=None,
+                        help="retrain report folder (default acceptance/ with --from-sets, else acceptance-40it/)")
+    parser.add_argument("--from-sets", nargs="+", default=None, metavar="SET_DIR",
+                        help="take the designs of these baseline set folders (runs/paper/4mm/lin ...) instead of "
+                             "running step 1")
     args = parser.parse_args(argv)
     out = Path(args.out).resolve()
 
     from loop.baseline import load_config, run_set
 
     t0 = time.perf_counter()
-    for name, cost, n, seed in SETS:
-        cfg = load_config(set_config(out, name, cost, n, seed, args.designs_per_set, args.max_iter))
-        run_set(cfg, workers=args.workers)
+    if args.from_sets is None:
+        for name, cost, n, seed in SETS:
+            cfg = load_config(set_config(out, name, cost, n, seed, args.designs_per_set, args.max_iter))
+            run_set(cfg, workers=args.workers)
     t_designs = time.perf_counter() - t0
 
-    rounds = link_archive(out, args.designs_per_set)
+    rounds = link_archive(out, args.designs_per_set,
+                          None if args.from_sets is None else [Path(p).resolve() for p in args.from_sets])
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     t1 = time.perf_counter()
@@ -121,7 +139,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if not args.no_retrain:
         gripforge("surrogate", "retrain", "--logs", str(logs), "--designs", str(out / "designs"),
-                  "--registry", str(out / "registry"), "--folds", "5", "--report", args.report)
+                  "--registry", str(out / "registry"), "--folds", "5", "--report",
+                  args.report or str(REPORT if args.from_sets else REPORT_40IT))
     return 0
 
 
