@@ -50,6 +50,8 @@ Every key, with its default (relative paths are relative to the config file)::
     folds = 5
     metric = "rmse"
     min_gain = 0.0
+    min_cv_r2 = 0.0                # score by the surrogate only once its cross-validated R^2 exceeds this
+                                   # (before: the prior); "off" uses any promoted surrogate
     # [surrogate.params] ...       model parameters
 
     [lab]
@@ -251,6 +253,7 @@ class SurrogateConfig:
     metric: str = "rmse"
     min_gain: float = 0.0
     enabled: bool = True
+    min_cv_r2: float | None = 0.0
 
 
 @dataclass(frozen=True)
@@ -326,7 +329,8 @@ class CampaignConfig:
                             "objectives": [o.name for o in self.acquisition.objectives]},
             "surrogate": {"kind": self.surrogate.kind, "params": dict(self.surrogate.params),
                           "folds": self.surrogate.folds, "metric": self.surrogate.metric,
-                          "min_gain": self.surrogate.min_gain, "enabled": self.surrogate.enabled},
+                          "min_gain": self.surrogate.min_gain, "enabled": self.surrogate.enabled,
+                          "min_cv_r2": self.surrogate.min_cv_r2},
             "lab": {"backend": lab.backend, "objects": list(lab.objects), "repeats": lab.repeats,
                     "poses": lab.poses if isinstance(lab.poses, str) else list(lab.poses),
                     "vacuum_kPa": lab.vacuum_kPa, "durability_cycles": lab.durability_cycles,
@@ -462,7 +466,7 @@ def _surrogate(top: _Table, open_loop: bool) -> SurrogateConfig:
     from surrogate.registry import METRICS
 
     t = top.sub("surrogate")
-    t.check({"kind", "params", "folds", "metric", "min_gain"})
+    t.check({"kind", "params", "folds", "metric", "min_gain", "min_cv_r2"})
     kind = t.choice("kind", tuple(sorted(MODEL_KINDS)), "gradient_boosting")
     params = t.get("params", dict, {})
     folds = t.positive("folds", 5)
@@ -470,7 +474,8 @@ def _surrogate(top: _Table, open_loop: bool) -> SurrogateConfig:
         raise t.fail("folds", f"must be at least 2, got {folds}")
     metric = t.choice("metric", tuple(sorted(METRICS)), "rmse")
     min_gain = t.get("min_gain", float, 0.0)
-    return SurrogateConfig(kind, dict(params), folds, metric, min_gain, enabled=not open_loop)
+    min_cv_r2 = None if t.data.get("min_cv_r2") == "off" else t.get("min_cv_r2", float, 0.0)
+    return SurrogateConfig(kind, dict(params), folds, metric, min_gain, enabled=not open_loop, min_cv_r2=min_cv_r2)
 
 
 def _lab(top: _Table, base: Path) -> LabConfig:

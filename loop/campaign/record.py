@@ -157,7 +157,8 @@ def worker_config(record: dict, root: Path, storage_label: str) -> Any:
     acquisition = AcquisitionConfig(a["kind"], a["kappa"], a["xi"], a["prior"],
                                     tuple(Objective.parse(o, "the published config") for o in a["objectives"]))
     s = c["surrogate"]
-    surrogate = SurrogateConfig(s["kind"], dict(s["params"]), s["folds"], s["metric"], s["min_gain"], s["enabled"])
+    surrogate = SurrogateConfig(s["kind"], dict(s["params"]), s["folds"], s["metric"], s["min_gain"], s["enabled"],
+                                s.get("min_cv_r2"))
     lab = c["lab"]
     poses = lab["poses"] if isinstance(lab["poses"], str) else tuple(lab["poses"])
     lab_cfg = LabConfig(lab["backend"], tuple(lab["objects"]), lab["repeats"], poses, lab["vacuum_kPa"],

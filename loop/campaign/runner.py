@@ -288,6 +288,11 @@ class Campaign:
                     version = Registry(self.paths.registry).current()
                 info = {"kind": "surrogate", "version": version} if version else \
                     {"kind": "prior", "prior": cfg.acquisition.prior}
+                withheld = self._withheld(version) if version else None
+                if withheld is not None:
+                    info = {"kind": "prior", "prior": cfg.acquisition.prior, "withheld": withheld}
+                    self.say(f"  round {k}: scored by the prior: surrogate {version} has a cross-validated R^2 of "
+                             f"{withheld['cv_r2']}, not above min_cv_r2 = {withheld['min_cv_r2']}")
                 self.paths.update_round(k, scorer=info)
         if info["kind"] == "prior":
             return PriorScorer(cfg.acquisition)
@@ -295,6 +300,24 @@ class Campaign:
         best = {o.name: max((v[o.name] for v in measured.values() if o.name in v), default=0.0)
                 for o in self.objectives}
         return SurrogateScorer(self.paths.registry, info["version"], cfg.acquisition, cfg.lab, best)
+
+    def _withheld(self, version: str) -> dict | None:
+        """Why surrogate ``version`` may not score a round (its cross-validated R^2 is too low), or None.
+
+        A surrogate whose out-of-fold predictions explain less of the measured force than their mean does
+        (R^2 <= 0, the default ``min_cv_r2``) ranks designs no better than chance, and on a few tested
+        designs often gives most of them one value, which leaves the sampler and the promotion nothing to go
+        on; the prior (the screening TO's own score) ranks them by physics until the surrogate has earned it.
+        """
+        from surrogate.registry import Registry
+
+        floor = self.cfg.surrogate.min_cv_r2
+        if floor is None:
+            return None
+        r2 = ((Registry(self.paths.registry).card(version).get("metrics") or {}).get("cv") or {}).get("r2")
+        if r2 is not None and r2 > floor:
+            return None
+        return {"version": version, "cv_r2": None if r2 is None else round(float(r2), 4), "min_cv_r2": floor}
 
     def round_study(self, k: int) -> Any:
         """The study of round ``k`` with a sampler seeded by (seed, round, trials so far[, pid])."""

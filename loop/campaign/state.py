@@ -39,6 +39,9 @@ STEPS = ("trials", "promoted", "selected", "tested", "imported", "done")
 #: Config entries that may change between runs of one campaign (more rounds extend it; files may move,
 #: the scenes' content is compared by its SHA-256).
 MUTABLE = ("rounds", "source", "out", "description", "screening.scene", "full.scene", "lab.poll_s", "lab.wait_s")
+#: Entries added after campaigns were first recorded, with the value that reproduces what a campaign recorded
+#: without them did, and the config line that gives that value.
+ADDED = {"surrogate.min_cv_r2": (None, '[surrogate] min_cv_r2 = "off"')}
 
 
 def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
@@ -59,11 +62,15 @@ def check_config(old: dict, new: dict) -> None:
         Naming the keys that differ (other than :data:`MUTABLE`).
     """
     a, b = _flatten(json.loads(json.dumps(old))), _flatten(json.loads(json.dumps(new)))
+    for key, (value, _) in ADDED.items():
+        a.setdefault(key, value)
     differ = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and not any(
         k == m or k.startswith(m + ".") for m in MUTABLE))
     if differ:
+        hints = [ADDED[k][1] for k in differ if k in ADDED]
         raise LoopError(f"the config differs from the one campaign {new.get('name')!r} was started with in "
-                        f"{differ[:6]}; restore them, or give the campaign another name")
+                        f"{differ[:6]}; restore them" + (f" ({'; '.join(hints)})" if hints else "")
+                        + ", or give the campaign another name")
 
 
 class CampaignPaths:

@@ -55,6 +55,7 @@ n_startup_trials = 2
 
 [surrogate]
 kind = "paper_linear"
+min_cv_r2 = "off"  # two tested designs a round: no surrogate earns a positive R^2; these test the machinery
 
 [lab]
 repeats = 2

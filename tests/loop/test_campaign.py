@@ -340,3 +340,37 @@ def test_a_trial_that_draws_the_genome_another_process_is_running_is_dropped_and
     (done,) = study.get_trials(states=(TS.COMPLETE,))
     assert done.params != other.params and len(calls) == 1 and calls[0] == done.user_attrs["design_id"]
     assert any("drawing again" in line for line in lines)
+
+
+def test_a_surrogate_that_does_not_beat_the_mean_out_of_fold_leaves_the_round_to_the_prior(campaign, tmp_path):
+    from dataclasses import replace
+
+    from loop.campaign.runner import Campaign
+    from surrogate.registry import Registry
+
+    cfg, _, _ = campaign
+    shutil.copytree(cfg.campaign_dir, tmp_path / cfg.name)
+    r2 = Registry(tmp_path / cfg.name / "registry").card("v1")["metrics"]["cv"]["r2"]
+    gated = lambda floor: Campaign(replace(cfg, out_root=tmp_path, surrogate=replace(cfg.surrogate,  # noqa: E731
+                                                                                       min_cv_r2=floor)), log=None)
+    assert gated(None)._withheld("v1") is None and gated(r2 - 1.0)._withheld("v1") is None
+    assert gated(r2)._withheld("v1") == {"version": "v1", "cv_r2": round(r2, 4), "min_cv_r2": r2}
+    scorer = gated(r2).round_scorer(3)
+    assert scorer.label == "prior:cost"
+    info = CampaignPaths(tmp_path / cfg.name).round(3)["scorer"]
+    assert info["kind"] == "prior" and info["withheld"]["version"] == "v1"
+
+
+def test_a_campaign_recorded_before_min_cv_r2_existed_resumes_only_without_the_gate(campaign, tmp_path):
+    from loop.campaign.state import check_config
+    from loop.errors import LoopError
+
+    cfg, _, _ = campaign
+    old = cfg.as_dict()
+    del old["surrogate"]["min_cv_r2"]  # as recorded before the key existed
+    check_config(old, cfg.as_dict())  # the fixture's config says "off": what those campaigns did
+    from dataclasses import replace
+
+    gated = replace(cfg, surrogate=replace(cfg.surrogate, min_cv_r2=0.0))
+    with pytest.raises(LoopError, match=r"surrogate\.min_cv_r2.*min_cv_r2 = \"off\""):
+        check_config(old, gated.as_dict())
