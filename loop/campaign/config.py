@@ -474,7 +474,10 @@ def _surrogate(top: _Table, open_loop: bool) -> SurrogateConfig:
         raise t.fail("folds", f"must be at least 2, got {folds}")
     metric = t.choice("metric", tuple(sorted(METRICS)), "rmse")
     min_gain = t.get("min_gain", float, 0.0)
-    min_cv_r2 = None if t.data.get("min_cv_r2") == "off" else t.get("min_cv_r2", float, 0.0)
+    raw = t.data.get("min_cv_r2")
+    if isinstance(raw, str) and raw != "off":
+        raise t.fail("min_cv_r2", f'must be a number or "off", got {raw!r}')
+    min_cv_r2 = None if raw == "off" else t.get("min_cv_r2", float, 0.0)
     return SurrogateConfig(kind, dict(params), folds, metric, min_gain, enabled=not open_loop, min_cv_r2=min_cv_r2)
 
 

@@ -93,6 +93,7 @@ def _replace(old, new):
 BAD = [
     (_prepend("colour = 'red'"), "unknown key(s) ['colour'] at the top level"),
     (_replace("rounds = 2", "rounds = 0"), "rounds must be a positive integer"),
+    (_replace('min_cv_r2 = "off"', 'min_cv_r2 = "none"'), 'surrogate.min_cv_r2 must be a number or "off"'),
     (_append("[acquisition]\nkind = 'pi'"), "acquisition.kind = 'pi'"),
     (_append("[acquisition]\nobjectives = ['cube']"), "acquisition.objectives name 'cube'"),
     (lambda t: _replace("[sampler]\n", "[sampler]\nkind = 'cmaes'\n")(t)
