@@ -20,6 +20,8 @@ Usage::
     python experiments/fidelity/study.py                      # 10 starts, levels 2d, 4mm, 2mm
     python experiments/fidelity/study.py --levels 2d,4mm,2mm,1mm   # the 1 mm reference: hours per design here
     python experiments/fidelity/study.py --report-only        # rebuild the report from the run folders
+    python experiments/fidelity/study.py --designs 0-4 &      # two processes share the runs
+    python experiments/fidelity/study.py --designs 5-9
     MKL_NUM_THREADS=1 python experiments/fidelity/study.py --seeds 2 --levels 2d,4mm --max-iter 5 \\
         --runs /tmp/fid/runs --out /tmp/fid/report   # a smoke test
 
@@ -73,6 +75,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     one_p.add_argument("--design", type=int, required=True)
     p.add_argument("--levels", default=DEFAULT_LEVELS, help=f"comma list (default {DEFAULT_LEVELS})")
     p.add_argument("--seeds", type=int, default=10, help="number of CPPN starts (default 10)")
+    p.add_argument("--designs", help="run only these of the starts, e.g. 5-7,9 (default all): to share the runs "
+                   "between processes; the report covers every start that has finished")
     p.add_argument("--reference", help="the level errors are measured against (default the finest chosen)")
     p.add_argument("--out", default=str(HERE), help="folder of report.md, report.json, fidelity.png")
     p.add_argument("--min-rho", type=float, default=0.7, help="rank correlation a screening level needs")
@@ -98,12 +102,29 @@ def check_reusable(folder: Path, key: dict) -> None:
         raise SystemExit(f"{folder} was finished with {old}, not {key}: delete it or choose another --runs folder")
 
 
+def design_subset(spec: str | None, count: int) -> list[int]:
+    """The design indices of ``--designs`` (comma list of indices and ranges ``a-b``), all ``count`` if None."""
+    if spec is None:
+        return list(range(count))
+    chosen: set[int] = set()
+    for part in (p.strip() for p in spec.split(",") if p.strip()):
+        lo, _, hi = part.partition("-")
+        try:
+            first, last = int(lo), int(hi or lo)
+        except ValueError:
+            raise SystemExit(f"study: --designs: {part!r} is not an index or a range a-b (for example 5-7,9)") from None
+        if not 0 <= first <= last < count:
+            raise SystemExit(f"study: --designs: {part!r} lies outside the {count} starts 0-{count - 1} (--seeds)")
+        chosen.update(range(first, last + 1))
+    return sorted(chosen)
+
+
 def run_all(args: argparse.Namespace, levels: list[str]) -> None:
     runs = Path(args.runs)
     key = one.run_key(settings_table(args), args.set_seed, args.stride, args.base)
     todo = []
     for name in levels:
-        for d in range(args.seeds):
+        for d in design_subset(args.designs, args.seeds):
             folder = one.run_dir(runs, name, d)
             check_reusable(folder, key)
             need_lab = not args.no_lab and not one.lab_done(folder, not args.no_end_caps)
