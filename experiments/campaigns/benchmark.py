@@ -20,6 +20,7 @@ import argparse
 import json
 import os
 import statistics
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
@@ -30,6 +31,8 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 CONFIGS = {"closed": HERE / "bench_closed.toml", "open": HERE / "bench_open.toml"}
 TARGET_RATIO = 1.25
+#: A tested design "holds" the sphere when its mean retention force exceeds this (N).
+HOLDS_N = 0.05
 
 
 def seeded(path: Path | str, seed: int, out: Path):
@@ -62,9 +65,10 @@ def run_one(loop: str, seed: int, out: str, config: str) -> dict:
         if r["best_measured_N"] is not None:
             best = r["best_measured_N"] if best is None else max(best, r["best_measured_N"])
         best_so_far.append(best)
+    forces = [float((t.get("measured") or {}).get("sphere") or 0.0) for t in status["tested"]]
     return {"loop": loop, "seed": seed, "campaign": cfg.name, "rounds_done": result.rounds_done,
             "message": result.message, "seconds_this_call": seconds, "tested": len(status["tested"]),
-            "best_sphere_N": best, "best_so_far_by_round": best_so_far,
+            "best_sphere_N": best, "best_so_far_by_round": best_so_far, "tested_sphere_N": forces,
             "best_design": status["best"][0]["design_id"] if status["best"] else None}
 
 
@@ -91,13 +95,16 @@ def plot(runs: list[dict], path: Path) -> None:
 def markdown(summary: dict) -> str:
     lines = ["# Closed loop vs open loop (issue 7), measured", "",
              f"Command: `{summary['command']}` at commit `{summary['commit']}`; "
-             f"{summary['wall_seconds']:.0f} s wall on this 2-core machine.", "",
-             "| seed | open loop best (N) | closed loop best (N) | ratio closed / open | tested (open, closed) |",
-             "|---|---|---|---|---|"]
+             f"{summary['wall_seconds']:.0f} s wall in this invocation (finished campaigns are read back) on this "
+             "2-core machine.", "",
+             "| seed | open loop best (N) | closed loop best (N) | ratio closed / open | tested (open, closed) "
+             f"| holding the sphere (> {HOLDS_N} N; open, closed) | median tested force (N; open, closed) |",
+             "|---|---|---|---|---|---|---|"]
     for s in summary["seeds"]:
         ratio = "-" if s["ratio"] is None else f"{s['ratio']:.2f}"
         lines.append(f"| {s['seed']} | {s['open_N']:.3f} | {s['closed_N']:.3f} | {ratio} | "
-                     f"{s['tested_open']}, {s['tested_closed']} |")
+                     f"{s['tested_open']}, {s['tested_closed']} | {s['holding_open']}, {s['holding_closed']} | "
+                     f"{s['median_open_N']:.2f}, {s['median_closed_N']:.2f} |")
     med = summary["median_ratio"]
     lines += ["", f"Median ratio over seeds: **{'-' if med is None else f'{med:.2f}'}** "
               f"(target >= {TARGET_RATIO}): **{'met' if summary['target_met'] else 'not met'}**.", "",
@@ -125,21 +132,30 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for s in seeds:
         o, c = by[("open", s)]["best_sphere_N"] or 0.0, by[("closed", s)]["best_sphere_N"] or 0.0
-        rows.append({"seed": s, "open_N": o, "closed_N": c, "ratio": c / o if o > 0 else None,
-                     "tested_open": by[("open", s)]["tested"], "tested_closed": by[("closed", s)]["tested"]})
+        row = {"seed": s, "open_N": o, "closed_N": c, "ratio": c / o if o > 0 else None,
+               "tested_open": by[("open", s)]["tested"], "tested_closed": by[("closed", s)]["tested"]}
+        for loop in ("open", "closed"):
+            forces = by[(loop, s)]["tested_sphere_N"]
+            row[f"holding_{loop}"] = sum(f > HOLDS_N for f in forces)
+            row[f"median_{loop}_N"] = statistics.median(forces) if forces else 0.0
+        rows.append(row)
     ratios = [r["ratio"] for r in rows if r["ratio"] is not None]
     median = statistics.median(ratios) if ratios else None
     import subprocess
 
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=ROOT).stdout.strip()
-    summary = {"command": "python experiments/campaigns/benchmark.py --seeds " + args.seeds,
+    given = sys.argv[1:] if argv is None else argv
+    summary = {"command": " ".join(["python experiments/campaigns/benchmark.py", *given]),
                "commit": commit, "wall_seconds": time.perf_counter() - t0, "target_ratio": TARGET_RATIO,
                "median_ratio": median, "target_met": median is not None and median >= TARGET_RATIO,
                "seeds": rows, "runs": runs}
+    from fem.io import atomic_write_json, atomic_write_text
+
     report = Path(args.report)
-    (report / "benchmark.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (report / "benchmark.md").write_text(markdown(summary))
+    report.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(report / "benchmark.json", summary)
+    atomic_write_text(report / "benchmark.md", markdown(summary))
     plot(runs, report / "benchmark.png")
     print(json.dumps({k: summary[k] for k in ("median_ratio", "target_met", "seeds")}, indent=2))
     return 0
