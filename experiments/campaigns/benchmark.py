@@ -4,12 +4,14 @@ Usage (from the repository root; resumable: a campaign that finished is read bac
 resumes)::
 
     python experiments/campaigns/benchmark.py [--seeds 0,1,2] [--workers 2] [--out runs/campaign-bench]
+    python experiments/campaigns/benchmark.py --seeds 3,4,5 --workers 1   # the run of record, benchmark.md
 
-Runs ``bench_closed.toml`` and ``bench_open.toml`` (this folder) once per seed, as campaigns named
-``<name>-s<seed>``, two at a time on the machine's cores (one BLAS thread each), then writes
-``benchmark.json``, ``benchmark.md`` and ``benchmark.png`` here: per seed the best measured sphere
-retention force of each loop (the mean of its repeats at the centre pose, as the campaign's lab round
-records it), the ratio closed / open, and the best-so-far force after every round.
+Runs ``bench_closed_closing.toml`` (or ``--closed``) and ``bench_open.toml`` (this folder) once per
+seed, as campaigns named ``<name>-s<seed>``, ``--workers`` at a time on the machine's cores (one BLAS
+thread each), then writes ``benchmark.json``, ``benchmark.md`` and ``benchmark.png`` to ``--report``
+(this folder): per seed the best measured sphere retention force of each loop (the mean of its repeats at
+the centre pose, as the campaign's lab round records it), the ratio closed / open, how many tested
+designs hold the sphere and their median force, and the best-so-far force after every round.
 
 Target (issue 7): closed loop at least 1.25x the open loop, median over the seeds.
 """
@@ -29,7 +31,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
-CONFIGS = {"closed": HERE / "bench_closed.toml", "open": HERE / "bench_open.toml"}
+CONFIGS = {"closed": HERE / "bench_closed_closing.toml", "open": HERE / "bench_open.toml"}
 TARGET_RATIO = 1.25
 #: A tested design "holds" the sphere when its mean retention force exceeds this (N).
 HOLDS_N = 0.05
