@@ -65,7 +65,7 @@ converged at 204-230. Both coarse levels get 150: in the iterations the 2D
 section settles no faster than the 4 mm mesh (it has the paper mesh's in-plane
 resolution), it is only 5-10 times cheaper per iteration. Finer 3D meshes
 resolve finer members that take longer to settle: 200 at 2 mm (the
-optimiser's default), 300 at 1 mm, where one iteration costs minutes here.
+optimiser's default), 300 at 1 mm, where one iteration took over 14 minutes here (14 GB resident).
 
 Pressure model
 --------------
