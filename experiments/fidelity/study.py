@@ -18,7 +18,7 @@ must have been run with the same settings), an interrupted one resumes its check
 Usage::
 
     python experiments/fidelity/study.py                      # 10 starts, levels 2d, 4mm, 2mm
-    python experiments/fidelity/study.py --levels 2d,4mm,2mm,1mm   # the 1 mm reference: hours per design here
+    python experiments/fidelity/study.py --levels 2d,4mm,2mm,1mm   # the 1 mm reference: days per design here
     python experiments/fidelity/study.py --report-only        # rebuild the report from the run folders
     python experiments/fidelity/study.py --designs 0-4 &      # two processes share the runs
     python experiments/fidelity/study.py --designs 5-9
@@ -108,9 +108,9 @@ def design_subset(spec: str | None, count: int) -> list[int]:
         return list(range(count))
     chosen: set[int] = set()
     for part in (p.strip() for p in spec.split(",") if p.strip()):
-        lo, _, hi = part.partition("-")
+        lo, dash, hi = part.partition("-")
         try:
-            first, last = int(lo), int(hi or lo)
+            first, last = int(lo), int(hi if dash else lo)
         except ValueError:
             raise SystemExit(f"study: --designs: {part!r} is not an index or a range a-b (for example 5-7,9)") from None
         if not 0 <= first <= last < count:
