@@ -33,6 +33,31 @@ et al. 2017),
 
 so disagreement between members adds to the predicted variance.
 
+Hurdle likelihood (``likelihood='hurdle'``). Most grasps of most designs hold
+nothing (the lab logs the noise floor of its load cell), and the rest follow
+a multiplicative law, so a member may instead predict the probability
+:math:`\\pi = \\operatorname{sigmoid}(\\ell)` that a grasp holds
+(:math:`F > F_h`, ``hold_threshold_N``) and the moments of
+:math:`\\log F` given that it holds, standardised over the holding training
+grasps (:math:`\\log F = a + b z`, :math:`z \\sim N(\\mu, \\sigma^2)`):
+
+.. math::
+
+    L = \\frac1n \\sum_i \\mathrm{BCE}(\\ell_i, h_i)
+        + \\frac{1}{n_h} \\sum_{i: h_i} \\lfloor \\sigma_i^{2\\beta} \\rfloor
+          \\Bigl[\\tfrac12 \\log \\sigma_i^2 + \\frac{(z_i - \\mu_i)^2}{2 \\sigma_i^2}\\Bigr].
+
+Its predictive moments mix the log-normal holding part with the empirical
+moments :math:`m_0, s_0` of the failed training grasps:
+
+.. math::
+
+    E[F] = \\pi\\, e^{a + b\\mu + b^2\\sigma^2/2} + (1 - \\pi) m_0, \\qquad
+    E[F^2] = \\pi\\, e^{2(a + b\\mu) + 2 b^2\\sigma^2} + (1 - \\pi) s_0,
+
+the log-normal exponents capped at ten times the largest training force; the
+ensemble mixes these moments over its members as above.
+
 Reproducibility: each fit and predict runs with ``num_threads`` intra-op
 threads, ``torch.use_deterministic_algorithms(True)`` and a forked RNG
 seeded from ``seed`` (member :math:`k` uses ``seed * 1000 + k``), restoring
@@ -56,7 +81,10 @@ from surrogate.errors import SurrogateError
 from surrogate.features import FeatureSpec
 from surrogate.splits import validation_split
 
-__all__ = ["DeepEnsemble", "VoxelForceNet", "beta_nll"]
+__all__ = ["LIKELIHOODS", "DeepEnsemble", "VoxelForceNet", "beta_nll", "hurdle_loss"]
+
+#: Likelihoods of a member's output (module docstring).
+LIKELIHOODS = ("gaussian", "hurdle")
 
 
 class VoxelForceNet(nn.Module):
@@ -74,9 +102,13 @@ class VoxelForceNet(nn.Module):
         :math:`2 \\times 2 \\times 2` map (code length :math:`32c`).
     hidden : int
         Width of the two hidden layers of the head.
+    n_out : int
+        Outputs per row, the variance last: 2 (mean, variance) or 3 (hold logit, mean, variance of the
+        hurdle likelihood). The outputs before the variance also get a linear term of the tabular features.
     """
 
-    def __init__(self, in_channels: int, n_tabular: int, channels: int = 8, hidden: int = 64) -> None:
+    def __init__(self, in_channels: int, n_tabular: int, channels: int = 8, hidden: int = 64,
+                 n_out: int = 2) -> None:
         super().__init__()
         c = channels
         self.encoder = nn.Sequential(
@@ -88,18 +120,20 @@ class VoxelForceNet(nn.Module):
         self.head = nn.Sequential(
             nn.Linear(32 * c + n_tabular, hidden), nn.GELU(),
             nn.Linear(hidden, hidden), nn.GELU(),
-            nn.Linear(hidden, 2),
+            nn.Linear(hidden, n_out),
         )
-        self.linear = nn.Linear(n_tabular, 1, bias=False)
+        self.linear = nn.Linear(n_tabular, n_out - 1, bias=False)
 
     def encode(self, voxels: torch.Tensor) -> torch.Tensor:
         """Codes ``(n_designs, 32c)`` of voxel channels ``(n_designs, C, nx, ny, nz)``."""
         return self.encoder(voxels)
 
-    def forward(self, code: torch.Tensor, tabular: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mean and variance (standardised units) per row from its design's code and its tabular features."""
+    def forward(self, code: torch.Tensor, tabular: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Per row from its design's code and its tabular features: ``(mean, variance)`` in standardised units,
+        or ``(hold logit, mean, variance)`` with ``n_out = 3``."""
         out = self.head(torch.cat([code, tabular], dim=1))
-        return out[:, 0] + self.linear(tabular)[:, 0], nn.functional.softplus(out[:, 1]) + 1e-6
+        first = out[:, :-1] + self.linear(tabular)
+        return (*first.unbind(dim=1), nn.functional.softplus(out[:, -1]) + 1e-6)
 
 
 def beta_nll(mean: torch.Tensor, var: torch.Tensor, y: torch.Tensor, beta: float) -> torch.Tensor:
@@ -108,6 +142,20 @@ def beta_nll(mean: torch.Tensor, var: torch.Tensor, y: torch.Tensor, beta: float
     if beta > 0:
         nll = nll * var.detach() ** beta
     return nll.mean()
+
+
+def hurdle_loss(logit: torch.Tensor, mean: torch.Tensor, var: torch.Tensor, z: torch.Tensor, held: torch.Tensor,
+                beta: float) -> torch.Tensor:
+    """The hurdle loss (module docstring): BCE of holding over all rows plus the :math:`\\beta`-NLL of the
+    standardised log force ``z`` over the holding rows (``held`` 1.0, else 0.0)."""
+    loss = nn.functional.binary_cross_entropy_with_logits(logit, held)
+    n_held = held.sum()
+    if n_held > 0:
+        nll = 0.5 * torch.log(var) + 0.5 * (z - mean) ** 2 / var
+        if beta > 0:
+            nll = nll * var.detach() ** beta
+        loss = loss + (nll * held).sum() / n_held
+    return loss
 
 
 @contextlib.contextmanager
@@ -149,7 +197,12 @@ class DeepEnsemble(SurrogateModel):
     val_fraction : float
         Share of the training designs each member holds out for early stopping.
     stop_on : {'nll', 'mse'}
-        Validation score of early stopping: Gaussian NLL, or squared error of the mean.
+        Validation score of early stopping: the likelihood's NLL (for the hurdle, its loss at
+        :math:`\\beta = 0`), or the squared error of the predicted mean force.
+    likelihood : {'gaussian', 'hurdle'}
+        A Gaussian on the force, or the hurdle of the module docstring (hold or not, then a log-normal force).
+    hold_threshold_N : float
+        :math:`F_h` of the hurdle: a grasp with more force held (the virtual lab's default threshold).
     seed : int
         Seed of everything random (weights, batches, validation designs).
     num_threads : int
@@ -162,8 +215,8 @@ class DeepEnsemble(SurrogateModel):
 
     def __init__(self, n_members: int = 5, channels: int = 8, hidden: int = 64, max_epochs: int = 200,
                  patience: int = 20, batch_designs: int = 8, lr: float = 2e-3, weight_decay: float = 1e-4,
-                 beta: float = 0.5, val_fraction: float = 0.2, stop_on: str = "nll", seed: int = 0,
-                 num_threads: int = 1) -> None:
+                 beta: float = 0.5, val_fraction: float = 0.2, stop_on: str = "nll", likelihood: str = "gaussian",
+                 hold_threshold_N: float = 0.05, seed: int = 0, num_threads: int = 1) -> None:
         self.n_members = n_members
         self.channels = channels
         self.hidden = hidden
@@ -175,6 +228,8 @@ class DeepEnsemble(SurrogateModel):
         self.beta = beta
         self.val_fraction = val_fraction
         self.stop_on = stop_on
+        self.likelihood = likelihood
+        self.hold_threshold_N = hold_threshold_N
         self.seed = seed
         self.num_threads = num_threads
 
@@ -192,11 +247,20 @@ class DeepEnsemble(SurrogateModel):
                                  f"{self.val_fraction}")
         if self.stop_on not in ("nll", "mse"):
             raise SurrogateError(f"DeepEnsemble stop_on = {self.stop_on!r}; choose 'nll' or 'mse'")
+        if self.likelihood not in LIKELIHOODS:
+            raise SurrogateError(f"DeepEnsemble likelihood = {self.likelihood!r}; choose one of {LIKELIHOODS}")
+        if not (isinstance(self.hold_threshold_N, int | float) and np.isfinite(self.hold_threshold_N)
+                and self.hold_threshold_N >= 0):
+            raise SurrogateError(f"DeepEnsemble hold_threshold_N = {self.hold_threshold_N!r}; give a force >= 0 (N)")
         if not isinstance(self.seed, int | np.integer):
             raise SurrogateError(f"DeepEnsemble seed = {self.seed!r}; give an integer")
 
+    @property
+    def _hurdle(self) -> bool:
+        return self.likelihood == "hurdle"
+
     def _net(self, spec: FeatureSpec, n_tabular: int) -> VoxelForceNet:
-        return VoxelForceNet(spec.n_channels, n_tabular, int(self.channels), int(self.hidden))
+        return VoxelForceNet(spec.n_channels, n_tabular, int(self.channels), int(self.hidden), 3 if self._hurdle else 2)
 
     # --- fit ---------------------------------------------------------------------------
     def fit(self, dataset) -> DeepEnsemble:
@@ -207,30 +271,60 @@ class DeepEnsemble(SurrogateModel):
         tab_mean = tab.mean(axis=0)
         tab_scale = tab.std(axis=0)
         tab_scale = np.where(tab_scale > 1e-12 * np.maximum(1.0, np.abs(tab_mean)), tab_scale, 1.0)
-        y_mean, y_scale = float(dataset.y.mean()), float(dataset.y.std())
-        y_scale = y_scale if y_scale > 0 else 1.0
+        y = np.asarray(dataset.y, dtype=np.float64)
+        held = y > float(self.hold_threshold_N)
+        # the target: the force, or (hurdle) its log over the holding grasps
+        target = np.log(np.maximum(y, 1e-12)) if self._hurdle else y
+        fit_rows = held if self._hurdle and held.sum() >= 2 else np.ones(y.size, dtype=bool)
+        y_mean, y_scale = float(target[fit_rows].mean()), float(target[fit_rows].std())
+        self.y_mean_, self.y_scale_ = y_mean, (y_scale if y_scale > 0 else 1.0)
+        failed = y[~held]
+        self.fail_moments_ = [float(failed.mean()), float((failed**2).mean())] if failed.size else [0.0, 0.0]
+        self.log_cap_ = float(np.log(10.0 * max(float(y.max()), float(self.hold_threshold_N), 1e-6)))
         tab_t = torch.from_numpy(((tab - tab_mean) / tab_scale).astype(np.float32))
-        y_t = torch.from_numpy(((dataset.y - y_mean) / y_scale).astype(np.float32))
+        z = (target - self.y_mean_) / self.y_scale_
+        targets = (torch.from_numpy(np.where(held, z, 0.0) if self._hurdle else z).float(),
+                   torch.from_numpy(held.astype(np.float32)), torch.from_numpy(y.astype(np.float32)))
         vox_t = torch.from_numpy(np.ascontiguousarray(dataset.voxels, dtype=np.float32))
         members, history = [], []
         for k in range(int(self.n_members)):
             member_seed = int(self.seed) * 1000 + k
             with _torch_session(self.num_threads, member_seed):
-                state, info = self._fit_member(dataset, tab_t, y_t, vox_t, member_seed)
+                state, info = self._fit_member(dataset, tab_t, targets, vox_t, member_seed)
             members.append(state)
             history.append({"member": k, "seed": member_seed, **info})
         self.members_ = members
         self.history_ = history
         self.tab_mean_ = tab_mean
         self.tab_scale_ = tab_scale
-        self.y_mean_ = y_mean
-        self.y_scale_ = y_scale
         self.std_floor_ = 1e-6 * max(float(np.std(dataset.y)), 1e-3)
         self.n_tabular_ = int(tab.shape[1])
         self.spec_ = dataset.spec
         return self
 
-    def _fit_member(self, dataset, tab_t: torch.Tensor, y_t: torch.Tensor, vox_t: torch.Tensor,
+    def _loss(self, out: tuple[torch.Tensor, ...], targets: tuple[torch.Tensor, ...], rows: torch.Tensor,
+              beta: float) -> torch.Tensor:
+        """The training loss of outputs ``out`` of rows ``rows`` (Gaussian beta-NLL, or the hurdle loss)."""
+        z, held, _ = targets
+        if self._hurdle:
+            return hurdle_loss(*out, z[rows], held[rows], beta)
+        return beta_nll(*out, z[rows], beta)
+
+    def _moments(self, out: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Predictive mean and variance (N, N^2) of one member's outputs (module docstring)."""
+        if not self._hurdle:
+            mean, var = out
+            return mean * self.y_scale_ + self.y_mean_, var * self.y_scale_**2
+        logit, mu, var = out
+        p = torch.sigmoid(logit)
+        loc, s2 = self.y_mean_ + self.y_scale_ * mu, self.y_scale_**2 * var
+        first = torch.exp(torch.clamp(loc + 0.5 * s2, max=self.log_cap_))
+        second = torch.exp(torch.clamp(2.0 * loc + 2.0 * s2, max=2.0 * self.log_cap_))
+        m0, s0 = self.fail_moments_
+        mean = p * first + (1.0 - p) * m0
+        return mean, torch.clamp(p * second + (1.0 - p) * s0 - mean**2, min=0.0)
+
+    def _fit_member(self, dataset, tab_t: torch.Tensor, targets: tuple[torch.Tensor, ...], vox_t: torch.Tensor,
                     member_seed: int) -> tuple[dict, dict]:
         rng = np.random.default_rng(member_seed)
         train_rows, val_rows = validation_split(dataset.groups, float(self.val_fraction), rng)
@@ -254,8 +348,7 @@ class DeepEnsemble(SurrogateModel):
                 local = torch.from_numpy(np.searchsorted(batch, d_index[rows]))
                 rows_t = torch.from_numpy(rows)
                 code = net.encode(vox_t[torch.from_numpy(batch)])
-                mean, var = net(code[local], tab_t[rows_t])
-                loss = beta_nll(mean, var, y_t[rows_t], float(self.beta))
+                loss = self._loss(net(code[local], tab_t[rows_t]), targets, rows_t, float(self.beta))
                 opt.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(net.parameters(), 10.0)
@@ -263,9 +356,13 @@ class DeepEnsemble(SurrogateModel):
             net.eval()
             with torch.no_grad():
                 code = net.encode(vox_t[torch.from_numpy(val_designs)])
-                mean, var = net(code[val_local], tab_t[val_rows_t])
-                y_val = y_t[val_rows_t]
-                val = float(beta_nll(mean, var, y_val, 0.0) if self.stop_on == "nll" else ((mean - y_val) ** 2).mean())
+                out = net(code[val_local], tab_t[val_rows_t])
+                if self.stop_on == "nll":
+                    val = float(self._loss(out, targets, val_rows_t, 0.0))
+                elif self._hurdle:
+                    val = float(((self._moments(out)[0] - targets[2][val_rows_t]) ** 2).mean())
+                else:
+                    val = float(((out[0] - targets[0][val_rows_t]) ** 2).mean())
             if not np.isfinite(val):
                 raise SurrogateError(f"DeepEnsemble diverged (validation {self.stop_on} {val}) at epoch {epoch}; "
                                      "lower lr")
@@ -281,6 +378,7 @@ class DeepEnsemble(SurrogateModel):
 
     # --- predict -----------------------------------------------------------------------
     def _member_predictions(self, dataset, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
+        """Every member's predictive mean and variance (N, N^2), ``(n_members, n_rows)`` each."""
         tab = ((dataset.tabular() - self.tab_mean_) / self.tab_scale_).astype(np.float32)
         tab_t = torch.from_numpy(tab)
         vox = np.ascontiguousarray(dataset.voxels, dtype=np.float32)
@@ -293,9 +391,9 @@ class DeepEnsemble(SurrogateModel):
             for k, state in enumerate(self.members_):
                 net.load_state_dict(state)
                 code = torch.cat([net.encode(torch.from_numpy(vox[s:s + chunk])) for s in range(0, len(vox), chunk)])
-                mean, var = net(code[idx], tab_t)
-                means[k] = mean.double().numpy()
-                variances[k] = var.double().numpy()
+                mean, var = self._moments(tuple(t.double() for t in net(code[idx], tab_t)))
+                means[k] = mean.numpy()
+                variances[k] = var.numpy()
         return means, variances
 
     def predict(self, dataset) -> tuple[np.ndarray, np.ndarray]:
@@ -303,9 +401,8 @@ class DeepEnsemble(SurrogateModel):
         self._check_predict_data(dataset)
         means, variances = self._member_predictions(dataset)
         mean = means.mean(axis=0)
-        var = np.maximum((variances + means**2).mean(axis=0) - mean**2, 0.0)
-        std = np.maximum(np.sqrt(var) * self.y_scale_, self.std_floor_)
-        return mean * self.y_scale_ + self.y_mean_, std
+        var = variances.mean(axis=0) + ((means - mean) ** 2).mean(axis=0)  # the mixture's, stably
+        return mean, np.maximum(np.sqrt(var), self.std_floor_)
 
     # --- state -------------------------------------------------------------------------
     def export_state(self) -> tuple[dict, dict]:
@@ -317,6 +414,7 @@ class DeepEnsemble(SurrogateModel):
         arrays["tab_mean"] = torch.from_numpy(np.asarray(self.tab_mean_, dtype=np.float64))
         arrays["tab_scale"] = torch.from_numpy(np.asarray(self.tab_scale_, dtype=np.float64))
         extras = {"y_mean": self.y_mean_, "y_scale": self.y_scale_, "std_floor": self.std_floor_,
+                  "fail_moments": list(self.fail_moments_), "log_cap": self.log_cap_,
                   "n_tabular": self.n_tabular_, "n_members": len(self.members_), "history": self.history_,
                   "spec": self.spec_.to_dict()}
         return extras, arrays
@@ -343,4 +441,7 @@ class DeepEnsemble(SurrogateModel):
         m.y_mean_ = float(extras["y_mean"])
         m.y_scale_ = float(extras["y_scale"])
         m.std_floor_ = float(extras["std_floor"])
+        # models saved before the hurdle likelihood: Gaussian, whose moments use neither
+        m.fail_moments_ = [float(v) for v in extras.get("fail_moments", (0.0, 0.0))]
+        m.log_cap_ = float(extras.get("log_cap", 0.0))
         return m

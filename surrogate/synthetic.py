@@ -13,7 +13,9 @@ per-object offset and :math:`\\rho^2 = dx^2 + dy^2` (mm):
 * ``"linear"``: :math:`F = 1.5 + 0.5 z_{SE} + 0.4 z_D`;
 * ``"easy"``: ``"exact_linear"`` plus :math:`o` (every model beats the mean on it);
 * ``"voxel"``: :math:`F = \\operatorname{softplus}(1 + 0.4 z_{SE} + 0.3 z_D
-  + 3 (p - \\bar p) + o - \\rho^2 / 150 - 0.15 \\log(1 + c))`.
+  + 3 (p - \\bar p) + o - \\rho^2 / 150 - 0.15 \\log(1 + c))`;
+* ``"hurdle"``: most grasps of some designs hold nothing, as in the lab: :math:`F = 0` unless
+  :math:`z_D + 3 (p - 0.5) > 0`, then :math:`F = \\exp(0.3 + 0.4 z_{SE} + o)`.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from surrogate.schema import LOG_COLUMNS, OBJECTS, campaign_round
 __all__ = ["LAWS", "POSES", "force_law", "random_design", "synthetic_dataset", "synthetic_rows",
            "write_synthetic_archive", "write_synthetic_logs"]
 
-LAWS = ("exact_linear", "linear", "easy", "voxel")
+LAWS = ("exact_linear", "linear", "easy", "voxel", "hurdle")
 MATERIALS = ("A-30", "A-85", "A-95")
 #: Test poses ``(dx_mm, dy_mm, tx_deg, ty_deg)``, the centre first.
 POSES: tuple[tuple[float, float, float, float], ...] = (
@@ -85,6 +87,9 @@ def force_law(law: str, record: DesignRecord, objects: np.ndarray, pose: np.ndar
     z_se, z_d = (np.log10(se) + 1.3) / 0.4, (d - 1.75) / 0.75
     if law == "linear":
         return np.full(n, 1.5 + 0.5 * z_se + 0.4 * z_d)
+    if law == "hurdle":
+        holds = z_d + 3.0 * (_pad(record) - 0.5) > 0.0
+        return np.exp(0.3 + 0.4 * z_se + off) * float(holds)
     rho2 = pose[:, 0] ** 2 + pose[:, 1] ** 2
     a = 1.0 + 0.4 * z_se + 0.3 * z_d + 3.0 * (_pad(record) - 0.5) + off - rho2 / 150.0 - 0.15 * np.log1p(cycle)
     return np.logaddexp(0.0, a)

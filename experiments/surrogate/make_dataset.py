@@ -20,13 +20,17 @@ Steps
    three objects at five poses (0: centre; 2: dy = 5 mm; 10: dx = 5 mm;
    24: dx = dy = 10 mm; 30: tilt 15 deg / 15 deg), three repeats, no
    durability block; answered by the virtual lab (seed 0) into
-   ``OUT/logs/<round>.parquet``.
+   ``OUT/logs/sets/<round>.parquet`` (campaign designs: ``OUT/logs/campaigns/<round>.parquet``).
 4. **Report.** ``gripforge surrogate retrain`` with design-grouped 5-fold
    cross-validation of the deep ensemble against the paper's linear fit,
    its report written to ``--report`` (default ``experiments/surrogate/acceptance/`` with ``--from-sets``,
    else ``acceptance-40it/``).
 
 With ``--from-sets`` step 1 is skipped and the designs are those of the given baseline set folders.
+With ``--from-runs`` it is skipped too and the designs are every finished run folder under the
+``designs/`` folder of each given campaign (``runs/campaign-bench-v3/bench-open-s3`` ...; design ids
+``<campaign>-<run>``, one round per campaign, ``c<kk>`` in the order given); both may be given together,
+and ``--logs OUT/logs/sets`` then scores the sets' designs alone.
 """
 
 from __future__ import annotations
@@ -61,6 +65,25 @@ def set_config(out: Path, name: str, cost: str, n: float, seed: int, designs: in
         f'[levels]\n4mm = "{SCENE.as_posix()}"\n\n'
         f'[optimize]\ncost = "{cost}"\nn = {n!r}\nmax_iter = {max_iter}\nmove = 0.1\nchange_tol = 0.01\n')
     return path
+
+
+def link_campaigns(out: Path, campaign_dirs: list[Path]) -> dict[str, list[str]]:
+    """Link every finished run folder of each campaign's ``designs/`` into ``OUT/designs``; ids per round."""
+    archive = out / "designs"
+    archive.mkdir(parents=True, exist_ok=True)
+    rounds: dict[str, list[str]] = {}
+    for k, camp in enumerate(campaign_dirs):
+        runs = sorted(p for p in (camp / "designs").glob("*") if (p / "result.json").is_file())
+        if not runs:
+            raise SystemExit(f"--from-runs {camp}: no finished run folders under {camp / 'designs'}")
+        ids = rounds.setdefault(f"c{k + 1:02d}", [])
+        for run in runs:
+            design_id = f"{camp.name}-{run.name}"
+            link = archive / design_id
+            if not link.exists():
+                link.symlink_to(os.path.relpath(run, archive))
+            ids.append(design_id)
+    return rounds
 
 
 def link_archive(out: Path, designs: int, set_dirs: list[Path] | None = None) -> dict[str, list[str]]:
@@ -107,31 +130,40 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--from-sets", nargs="+", default=None, metavar="SET_DIR",
                         help="take the designs of these baseline set folders (runs/paper/4mm/lin ...) instead of "
                              "running step 1")
+    parser.add_argument("--from-runs", nargs="+", default=None, metavar="CAMPAIGN_DIR",
+                        help="take every finished run folder of these campaigns' designs/ (with --from-sets: as well)")
     args = parser.parse_args(argv)
     out = Path(args.out).resolve()
 
     from loop.baseline import load_config, run_set
 
     t0 = time.perf_counter()
-    if args.from_sets is None:
+    if args.from_sets is None and args.from_runs is None:
         for name, cost, n, seed in SETS:
             cfg = load_config(set_config(out, name, cost, n, seed, args.designs_per_set, args.max_iter))
             run_set(cfg, workers=args.workers)
     t_designs = time.perf_counter() - t0
 
-    rounds = link_archive(out, args.designs_per_set,
-                          None if args.from_sets is None else [Path(p).resolve() for p in args.from_sets])
+    rounds: dict[str, list[str]] = {}  # "sets/r01", "campaigns/c01", ...: log file (no suffix) -> design ids
+    if args.from_sets is not None or args.from_runs is None:
+        sets = link_archive(out, args.designs_per_set,
+                            None if args.from_sets is None else [Path(p).resolve() for p in args.from_sets])
+        rounds.update({f"sets/{r}": ids for r, ids in sets.items()})
+    if args.from_runs is not None:
+        camps = link_campaigns(out, [Path(p).resolve() for p in args.from_runs])
+        rounds.update({f"campaigns/{r}": ids for r, ids in camps.items()})
     logs = out / "logs"
-    logs.mkdir(exist_ok=True)
     t1 = time.perf_counter()
     for rnd, ids in rounds.items():
         log = logs / f"{rnd}.parquet"
         if log.is_file() or not ids:
             continue
         plan = out / "plans" / f"{rnd}.csv"
-        plan.parent.mkdir(exist_ok=True)
+        plan.parent.mkdir(parents=True, exist_ok=True)
+        log.parent.mkdir(parents=True, exist_ok=True)
+        plan_id = f"{rnd.split('/')[-1]}-dataset"  # the round, as campaign_round reads it
         gripforge("lab", "plan", *ids, "--designs", str(out / "designs"), "--objects", OBJECTS, "--poses", POSES,
-                  "--repeats", str(REPEATS), "--no-durability", "--plan-id", f"{rnd}-dataset", "--out", str(plan))
+                  "--repeats", str(REPEATS), "--no-durability", "--plan-id", plan_id, "--out", str(plan))
         gripforge("lab", "emulate", str(plan), "--designs", str(out / "designs"), "--out", str(log))
     t_lab = time.perf_counter() - t1
     n_designs = sum(len(v) for v in rounds.values())

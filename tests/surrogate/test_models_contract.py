@@ -17,7 +17,7 @@ from sklearn.base import clone
 
 from surrogate.baselines import GradientBoostingSurrogate, PaperLinear
 from surrogate.errors import SurrogateError
-from surrogate.metrics import rmse
+from surrogate.metrics import r2, rmse
 from surrogate.models import DeepEnsemble
 from surrogate.registry import Registry
 from surrogate.splits import design_folds
@@ -178,3 +178,33 @@ class TestDeepEnsemble(ModelContract):
         other = clone(model).set_params(seed=12).fit(easy[0])
         assert not np.array_equal(other.predict(easy[1])[0], model.predict(easy[1])[0])
         assert all(m["best_epoch"] >= 1 for m in model.history_)
+
+
+class TestHurdleEnsemble(ModelContract):
+    """The ensemble with the hurdle likelihood (hold or not, then a log-normal force) passes the same contract."""
+
+    exact_tol = 0.15
+
+    @classmethod
+    def make_model(cls, exact: bool = False):
+        return DeepEnsemble(n_members=2, channels=4, hidden=32, max_epochs=80, patience=15, lr=3e-3,
+                            stop_on="mse" if exact else "nll", likelihood="hurdle", seed=11)
+
+    def test_on_forces_that_are_mostly_zero_it_beats_the_gaussian_ensemble(self):
+        """Hurdle law: 45 % of the grasps hold nothing; whether a design holds only its voxels and D tell."""
+        ds = synthetic_dataset(60, law="hurdle", noise_N=0.01, resolution=RES, seed=5)
+        train, test = (ds.subset(rows) for rows in design_folds(ds, 4, 0)[0])
+        scores = {}
+        for likelihood in ("gaussian", "hurdle"):
+            model = DeepEnsemble(n_members=2, channels=4, hidden=32, max_epochs=80, patience=15, lr=3e-3,
+                                 likelihood=likelihood, seed=11).fit(train)
+            mean, std = model.predict(test)
+            scores[likelihood] = r2(test.y, mean)
+            assert np.all(np.isfinite(mean)) and np.all(std > 0)
+        assert scores["hurdle"] > 0.85 and scores["hurdle"] > scores["gaussian"] + 0.05, scores
+
+    def test_bad_likelihood_and_threshold_name_the_parameter(self, easy):
+        with pytest.raises(SurrogateError, match="likelihood"):
+            DeepEnsemble(likelihood="poisson").fit(easy[0])
+        with pytest.raises(SurrogateError, match="hold_threshold_N"):
+            DeepEnsemble(likelihood="hurdle", hold_threshold_N=-1.0).fit(easy[0])
