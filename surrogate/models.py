@@ -34,12 +34,11 @@ et al. 2017),
 so disagreement between members adds to the predicted variance.
 
 Hurdle likelihood (``likelihood='hurdle'``). Most grasps of most designs hold
-nothing (the lab logs the noise floor of its load cell), and the rest follow
-a multiplicative law, so a member may instead predict the probability
-:math:`\\pi = \\operatorname{sigmoid}(\\ell)` that a grasp holds
-(:math:`F > F_h`, ``hold_threshold_N``) and the moments of
-:math:`\\log F` given that it holds, standardised over the holding training
-grasps (:math:`\\log F = a + b z`, :math:`z \\sim N(\\mu, \\sigma^2)`):
+nothing (the lab logs the noise floor of its load cell), so a member may
+instead predict the probability :math:`\\pi = \\operatorname{sigmoid}(\\ell)`
+that a grasp holds (:math:`F > F_h`, ``hold_threshold_N``) and the mean and
+variance of the force given that it holds, standardised over the holding
+training grasps (:math:`F = a + b z`, :math:`z \\sim N(\\mu, \\sigma^2)`):
 
 .. math::
 
@@ -47,16 +46,18 @@ grasps (:math:`\\log F = a + b z`, :math:`z \\sim N(\\mu, \\sigma^2)`):
         + \\frac{1}{n_h} \\sum_{i: h_i} \\lfloor \\sigma_i^{2\\beta} \\rfloor
           \\Bigl[\\tfrac12 \\log \\sigma_i^2 + \\frac{(z_i - \\mu_i)^2}{2 \\sigma_i^2}\\Bigr].
 
-Its predictive moments mix the log-normal holding part with the empirical
-moments :math:`m_0, s_0` of the failed training grasps:
+Its predictive moments mix the holding part with the empirical moments
+:math:`m_0, s_0` of the failed training grasps:
 
 .. math::
 
-    E[F] = \\pi\\, e^{a + b\\mu + b^2\\sigma^2/2} + (1 - \\pi) m_0, \\qquad
-    E[F^2] = \\pi\\, e^{2(a + b\\mu) + 2 b^2\\sigma^2} + (1 - \\pi) s_0,
+    E[F] = \\pi (a + b\\mu) + (1 - \\pi) m_0, \\qquad
+    E[F^2] = \\pi \\bigl((a + b\\mu)^2 + b^2\\sigma^2\\bigr) + (1 - \\pi) s_0,
 
-the log-normal exponents capped at ten times the largest training force; the
-ensemble mixes these moments over its members as above.
+and the ensemble mixes these moments over its members as above. (A
+log-normal holding part, the lab's noise model, was tried first: its mean
+:math:`e^{\\mu + \\sigma^2/2}` blew up on designs unlike the training ones,
+R^2 -1.24 against the Gaussian ensemble's 0.47 on 180 campaign designs.)
 
 Reproducibility: each fit and predict runs with ``num_threads`` intra-op
 threads, ``torch.use_deterministic_algorithms(True)`` and a forked RNG
@@ -147,7 +148,7 @@ def beta_nll(mean: torch.Tensor, var: torch.Tensor, y: torch.Tensor, beta: float
 def hurdle_loss(logit: torch.Tensor, mean: torch.Tensor, var: torch.Tensor, z: torch.Tensor, held: torch.Tensor,
                 beta: float) -> torch.Tensor:
     """The hurdle loss (module docstring): BCE of holding over all rows plus the :math:`\\beta`-NLL of the
-    standardised log force ``z`` over the holding rows (``held`` 1.0, else 0.0)."""
+    standardised force ``z`` over the holding rows (``held`` 1.0, else 0.0)."""
     loss = nn.functional.binary_cross_entropy_with_logits(logit, held)
     n_held = held.sum()
     if n_held > 0:
@@ -200,7 +201,7 @@ class DeepEnsemble(SurrogateModel):
         Validation score of early stopping: the likelihood's NLL (for the hurdle, its loss at
         :math:`\\beta = 0`), or the squared error of the predicted mean force.
     likelihood : {'gaussian', 'hurdle'}
-        A Gaussian on the force, or the hurdle of the module docstring (hold or not, then a log-normal force).
+        A Gaussian on the force, or the hurdle of the module docstring (hold or not, then the force).
     hold_threshold_N : float
         :math:`F_h` of the hurdle: a grasp with more force held (the virtual lab's default threshold).
     seed : int
@@ -273,16 +274,14 @@ class DeepEnsemble(SurrogateModel):
         tab_scale = np.where(tab_scale > 1e-12 * np.maximum(1.0, np.abs(tab_mean)), tab_scale, 1.0)
         y = np.asarray(dataset.y, dtype=np.float64)
         held = y > float(self.hold_threshold_N)
-        # the target: the force, or (hurdle) its log over the holding grasps
-        target = np.log(np.maximum(y, 1e-12)) if self._hurdle else y
+        # standardised over every grasp, or (hurdle) over the holding ones
         fit_rows = held if self._hurdle and held.sum() >= 2 else np.ones(y.size, dtype=bool)
-        y_mean, y_scale = float(target[fit_rows].mean()), float(target[fit_rows].std())
+        y_mean, y_scale = float(y[fit_rows].mean()), float(y[fit_rows].std())
         self.y_mean_, self.y_scale_ = y_mean, (y_scale if y_scale > 0 else 1.0)
         failed = y[~held]
         self.fail_moments_ = [float(failed.mean()), float((failed**2).mean())] if failed.size else [0.0, 0.0]
-        self.log_cap_ = float(np.log(10.0 * max(float(y.max()), float(self.hold_threshold_N), 1e-6)))
         tab_t = torch.from_numpy(((tab - tab_mean) / tab_scale).astype(np.float32))
-        z = (target - self.y_mean_) / self.y_scale_
+        z = (y - self.y_mean_) / self.y_scale_
         targets = (torch.from_numpy(np.where(held, z, 0.0) if self._hurdle else z).float(),
                    torch.from_numpy(held.astype(np.float32)), torch.from_numpy(y.astype(np.float32)))
         vox_t = torch.from_numpy(np.ascontiguousarray(dataset.voxels, dtype=np.float32))
@@ -317,12 +316,11 @@ class DeepEnsemble(SurrogateModel):
             return mean * self.y_scale_ + self.y_mean_, var * self.y_scale_**2
         logit, mu, var = out
         p = torch.sigmoid(logit)
-        loc, s2 = self.y_mean_ + self.y_scale_ * mu, self.y_scale_**2 * var
-        first = torch.exp(torch.clamp(loc + 0.5 * s2, max=self.log_cap_))
-        second = torch.exp(torch.clamp(2.0 * loc + 2.0 * s2, max=2.0 * self.log_cap_))
+        held_mean = self.y_mean_ + self.y_scale_ * mu
         m0, s0 = self.fail_moments_
-        mean = p * first + (1.0 - p) * m0
-        return mean, torch.clamp(p * second + (1.0 - p) * s0 - mean**2, min=0.0)
+        mean = p * held_mean + (1.0 - p) * m0
+        second = p * (held_mean**2 + self.y_scale_**2 * var) + (1.0 - p) * s0
+        return mean, torch.clamp(second - mean**2, min=0.0)
 
     def _fit_member(self, dataset, tab_t: torch.Tensor, targets: tuple[torch.Tensor, ...], vox_t: torch.Tensor,
                     member_seed: int) -> tuple[dict, dict]:
@@ -414,7 +412,7 @@ class DeepEnsemble(SurrogateModel):
         arrays["tab_mean"] = torch.from_numpy(np.asarray(self.tab_mean_, dtype=np.float64))
         arrays["tab_scale"] = torch.from_numpy(np.asarray(self.tab_scale_, dtype=np.float64))
         extras = {"y_mean": self.y_mean_, "y_scale": self.y_scale_, "std_floor": self.std_floor_,
-                  "fail_moments": list(self.fail_moments_), "log_cap": self.log_cap_,
+                  "fail_moments": list(self.fail_moments_),
                   "n_tabular": self.n_tabular_, "n_members": len(self.members_), "history": self.history_,
                   "spec": self.spec_.to_dict()}
         return extras, arrays
@@ -441,7 +439,6 @@ class DeepEnsemble(SurrogateModel):
         m.y_mean_ = float(extras["y_mean"])
         m.y_scale_ = float(extras["y_scale"])
         m.std_floor_ = float(extras["std_floor"])
-        # models saved before the hurdle likelihood: Gaussian, whose moments use neither
+        # models saved before the hurdle likelihood are Gaussian, whose moments do not use it
         m.fail_moments_ = [float(v) for v in extras.get("fail_moments", (0.0, 0.0))]
-        m.log_cap_ = float(extras.get("log_cap", 0.0))
         return m
