@@ -70,7 +70,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -100,26 +100,28 @@ class VoxelForceNet(nn.Module):
     channels : int
         Width :math:`c` of the first convolution; the encoder has
         :math:`c, 2c, 4c` channels at strides 2, 4, 8, pooled to a
-        :math:`2 \\times 2 \\times 2` map (code length :math:`32c`).
+        map of ``pooled`` cells (default :math:`2 \\times 2 \\times 2`: code length :math:`32c`).
     hidden : int
         Width of the two hidden layers of the head.
+    pooled : tuple of int
+        Cells ``(x, y, z)`` of the pooled map: more keep more of the spatial layout.
     n_out : int
         Outputs per row, the variance last: 2 (mean, variance) or 3 (hold logit, mean, variance of the
         hurdle likelihood). The outputs before the variance also get a linear term of the tabular features.
     """
 
     def __init__(self, in_channels: int, n_tabular: int, channels: int = 8, hidden: int = 64,
-                 n_out: int = 2) -> None:
+                 n_out: int = 2, pooled: tuple[int, int, int] = (2, 2, 2)) -> None:
         super().__init__()
         c = channels
         self.encoder = nn.Sequential(
             nn.Conv3d(in_channels, c, 4, stride=2, padding=1), nn.GELU(),
             nn.Conv3d(c, 2 * c, 4, stride=2, padding=1), nn.GELU(),
             nn.Conv3d(2 * c, 4 * c, 3, stride=2, padding=1), nn.GELU(),
-            nn.AdaptiveAvgPool3d((2, 2, 2)), nn.Flatten(),
+            nn.AdaptiveAvgPool3d(tuple(int(n) for n in pooled)), nn.Flatten(),
         )
         self.head = nn.Sequential(
-            nn.Linear(32 * c + n_tabular, hidden), nn.GELU(),
+            nn.Linear(4 * c * int(np.prod(pooled)) + n_tabular, hidden), nn.GELU(),
             nn.Linear(hidden, hidden), nn.GELU(),
             nn.Linear(hidden, n_out),
         )
@@ -184,6 +186,8 @@ class DeepEnsemble(SurrogateModel):
         Ensemble size :math:`M`.
     channels, hidden : int
         Member widths (:class:`VoxelForceNet`).
+    pooled : sequence of 3 int, optional
+        Cells of the encoder's pooled map (:class:`VoxelForceNet`); default ``(2, 2, 2)``.
     max_epochs : int
         Upper bound on passes over the training designs.
     patience : int
@@ -214,13 +218,15 @@ class DeepEnsemble(SurrogateModel):
     kind = "deep_ensemble"
     state_format = "torch"
 
-    def __init__(self, n_members: int = 5, channels: int = 8, hidden: int = 64, max_epochs: int = 200,
-                 patience: int = 20, batch_designs: int = 8, lr: float = 2e-3, weight_decay: float = 1e-4,
+    def __init__(self, n_members: int = 5, channels: int = 8, hidden: int = 64,
+                 pooled: Sequence[int] | None = None, max_epochs: int = 200, patience: int = 20,
+                 batch_designs: int = 8, lr: float = 2e-3, weight_decay: float = 1e-4,
                  beta: float = 0.5, val_fraction: float = 0.2, stop_on: str = "nll", likelihood: str = "gaussian",
                  hold_threshold_N: float = 0.05, seed: int = 0, num_threads: int = 1) -> None:
         self.n_members = n_members
         self.channels = channels
         self.hidden = hidden
+        self.pooled = pooled
         self.max_epochs = max_epochs
         self.patience = patience
         self.batch_designs = batch_designs
@@ -248,6 +254,10 @@ class DeepEnsemble(SurrogateModel):
                                  f"{self.val_fraction}")
         if self.stop_on not in ("nll", "mse"):
             raise SurrogateError(f"DeepEnsemble stop_on = {self.stop_on!r}; choose 'nll' or 'mse'")
+        pooled = list(self._pooled) if isinstance(self._pooled, tuple | list) else []
+        if len(pooled) != 3 or not all(isinstance(n, int | np.integer) and not isinstance(n, bool) and n >= 1
+                                       for n in pooled):
+            raise SurrogateError(f"DeepEnsemble pooled = {self.pooled!r}; give 3 cell counts >= 1, e.g. [2, 2, 4]")
         if self.likelihood not in LIKELIHOODS:
             raise SurrogateError(f"DeepEnsemble likelihood = {self.likelihood!r}; choose one of {LIKELIHOODS}")
         if not (isinstance(self.hold_threshold_N, int | float) and np.isfinite(self.hold_threshold_N)
@@ -257,11 +267,16 @@ class DeepEnsemble(SurrogateModel):
             raise SurrogateError(f"DeepEnsemble seed = {self.seed!r}; give an integer")
 
     @property
+    def _pooled(self) -> Any:
+        return (2, 2, 2) if self.pooled is None else self.pooled
+
+    @property
     def _hurdle(self) -> bool:
         return self.likelihood == "hurdle"
 
     def _net(self, spec: FeatureSpec, n_tabular: int) -> VoxelForceNet:
-        return VoxelForceNet(spec.n_channels, n_tabular, int(self.channels), int(self.hidden), 3 if self._hurdle else 2)
+        return VoxelForceNet(spec.n_channels, n_tabular, int(self.channels), int(self.hidden), 3 if self._hurdle else 2,
+                             tuple(int(n) for n in self._pooled))
 
     # --- fit ---------------------------------------------------------------------------
     def fit(self, dataset) -> DeepEnsemble:

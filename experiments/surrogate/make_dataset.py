@@ -4,6 +4,10 @@ Usage (from the repository root; resumable, a re-run skips finished work)::
 
     python experiments/surrogate/make_dataset.py [--out runs/surrogate-dataset] [--workers 2]
                                                  [--designs-per-set 20] [--max-iter 40] [--no-retrain]
+                                                 [--from-sets SET_DIR...] [--from-runs CAMPAIGN_DIR...]
+
+(the acceptance datasets of ``experiments/surrogate/README.md``: ``--from-sets`` with the baseline's five sets
+and ``--from-runs`` with the closed-loop benchmark's six campaigns)
 
 Steps
 -----
