@@ -308,16 +308,29 @@ class Campaign:
         (R^2 <= 0, the default ``min_cv_r2``) ranks designs no better than chance, and on a few tested
         designs often gives most of them one value, which leaves the sampler and the promotion nothing to go
         on; the prior (the screening TO's own score) ranks them by physics until the surrogate has earned it.
+
+        The R^2 is the freshest one of ``version``'s recipe: that of the latest retrain that compared a new
+        model with it (refit on its own logs, scored on that retrain's folds, which hold every design tested
+        so far), else that of its own card (scored on the designs it was trained with).
         """
         from surrogate.registry import Registry
 
         floor = self.cfg.surrogate.min_cv_r2
         if floor is None:
             return None
-        r2 = ((Registry(self.paths.registry).card(version).get("metrics") or {}).get("cv") or {}).get("r2")
+        registry = Registry(self.paths.registry)
+        r2, source = ((registry.card(version).get("metrics") or {}).get("cv") or {}).get("r2"), version
+        for later in reversed(registry.versions()):
+            metrics = registry.card(later).get("metrics") or {}
+            if later == version:
+                break
+            if metrics.get("compared_with") == version and (metrics.get("current_cv") or {}).get("r2") is not None:
+                r2, source = metrics["current_cv"]["r2"], later
+                break
         if r2 is not None and r2 > floor:
             return None
-        return {"version": version, "cv_r2": None if r2 is None else round(float(r2), 4), "min_cv_r2": floor}
+        return {"version": version, "cv_r2": None if r2 is None else round(float(r2), 4), "min_cv_r2": floor,
+                "cv_r2_from": source}
 
     def round_study(self, k: int) -> Any:
         """The study of round ``k`` with a sampler seeded by (seed, round, trials so far[, pid])."""

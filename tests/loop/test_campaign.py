@@ -342,6 +342,32 @@ def test_a_trial_that_draws_the_genome_another_process_is_running_is_dropped_and
     assert any("drawing again" in line for line in lines)
 
 
+def test_the_gate_reads_the_current_models_r2_from_the_latest_retrain_that_rescored_it(campaign, tmp_path):
+    """A retrain that keeps v1 scores v1's recipe again on every design so far: that R^2, not v1's card's, counts."""
+    from dataclasses import replace
+
+    from loop.campaign.runner import Campaign
+    from surrogate.registry import Registry
+
+    cfg, _, _ = campaign
+    shutil.copytree(cfg.campaign_dir, tmp_path / cfg.name)
+    reg = Registry(tmp_path / cfg.name / "registry")
+    for v in reg.versions():
+        if v != "v1":
+            shutil.rmtree(reg.root / v)
+    card_r2 = reg.card("v1")["metrics"]["cv"]["r2"]
+    model, _ = reg.load("v1")
+    gated = Campaign(replace(cfg, out_root=tmp_path, surrogate=replace(cfg.surrogate, min_cv_r2=card_r2 - 0.5)),
+                     log=None)
+    assert gated._withheld("v1") is None  # v1's own card clears the floor
+    kept = reg.save(model, metrics={"cv": {"r2": card_r2 - 0.1}, "compared_with": "v1",
+                                    "current_cv": {"r2": card_r2 - 0.9}})  # a later retrain, v1 kept
+    assert gated._withheld("v1") == {"version": "v1", "cv_r2": round(card_r2 - 0.9, 4),
+                                     "min_cv_r2": card_r2 - 0.5, "cv_r2_from": kept}
+    reg.save(model, metrics={"cv": {"r2": 0.0}, "compared_with": "v9"})  # compared with another: no say on v1
+    assert gated._withheld("v1")["cv_r2_from"] == kept
+
+
 def test_a_surrogate_that_does_not_beat_the_mean_out_of_fold_leaves_the_round_to_the_prior(campaign, tmp_path):
     from dataclasses import replace
 
@@ -354,7 +380,7 @@ def test_a_surrogate_that_does_not_beat_the_mean_out_of_fold_leaves_the_round_to
     gated = lambda floor: Campaign(replace(cfg, out_root=tmp_path, surrogate=replace(cfg.surrogate,  # noqa: E731
                                                                                        min_cv_r2=floor)), log=None)
     assert gated(None)._withheld("v1") is None and gated(r2 - 1.0)._withheld("v1") is None
-    assert gated(r2)._withheld("v1") == {"version": "v1", "cv_r2": round(r2, 4), "min_cv_r2": r2}
+    assert gated(r2)._withheld("v1") == {"version": "v1", "cv_r2": round(r2, 4), "min_cv_r2": r2, "cv_r2_from": "v1"}
     scorer = gated(r2).round_scorer(3)
     assert scorer.label == "prior:cost"
     info = CampaignPaths(tmp_path / cfg.name).round(3)["scorer"]
