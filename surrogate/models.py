@@ -128,7 +128,7 @@ class VoxelForceNet(nn.Module):
         self.linear = nn.Linear(n_tabular, n_out - 1, bias=False)
 
     def encode(self, voxels: torch.Tensor) -> torch.Tensor:
-        """Codes ``(n_designs, 32c)`` of voxel channels ``(n_designs, C, nx, ny, nz)``."""
+        """Codes ``(n_designs, 4c * prod(pooled))`` of voxel channels ``(n_designs, C, nx, ny, nz)``."""
         return self.encoder(voxels)
 
     def forward(self, code: torch.Tensor, tabular: torch.Tensor) -> tuple[torch.Tensor, ...]:
