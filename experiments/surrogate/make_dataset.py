@@ -27,8 +27,8 @@ Steps
    ``OUT/logs/sets/<round>.parquet`` (campaign designs: ``OUT/logs/campaigns/<round>.parquet``).
 4. **Report.** ``gripforge surrogate retrain`` with design-grouped 5-fold
    cross-validation of the deep ensemble against the paper's linear fit,
-   its report written to ``--report`` (default ``experiments/surrogate/acceptance/`` with ``--from-sets``,
-   else ``acceptance-40it/``).
+   its report written to ``--report`` (default ``experiments/surrogate/acceptance-520/`` with ``--from-runs``,
+   ``acceptance/`` with ``--from-sets`` alone, else ``acceptance-40it/``).
 
 With ``--from-sets`` step 1 is skipped and the designs are those of the given baseline set folders.
 With ``--from-runs`` it is skipped too and the designs are every finished run folder under the
@@ -50,6 +50,7 @@ ROOT = Path(__file__).resolve().parents[2]
 SCENE = ROOT / "experiments" / "scenes" / "gripper_4mm.toml"
 REPORT = ROOT / "experiments" / "surrogate" / "acceptance"
 REPORT_40IT = ROOT / "experiments" / "surrogate" / "acceptance-40it"
+REPORT_520 = ROOT / "experiments" / "surrogate" / "acceptance-520"
 
 # (set name, cost, n, seed): the paper's five cost functions plus lin at n = 2
 SETS = (("unpen", "unpen", 1.0, 101), ("lin1", "lin", 1.0, 102),
@@ -130,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-iter", type=int, default=40)
     parser.add_argument("--no-retrain", action="store_true")
     parser.add_argument("--report", default=None,
-                        help="retrain report folder (default acceptance/ with --from-sets, else acceptance-40it/)")
+                        help="retrain report folder (default acceptance-520/ with --from-runs, acceptance/ with "
+                             "--from-sets alone, else acceptance-40it/)")
     parser.add_argument("--from-sets", nargs="+", default=None, metavar="SET_DIR",
                         help="take the designs of these baseline set folders (runs/paper/4mm/lin ...) instead of "
                              "running step 1")
@@ -176,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_retrain:
         gripforge("surrogate", "retrain", "--logs", str(logs), "--designs", str(out / "designs"),
                   "--registry", str(out / "registry"), "--folds", "5", "--report",
-                  args.report or str(REPORT if args.from_sets else REPORT_40IT))
+                  args.report or str(REPORT_520 if args.from_runs else REPORT if args.from_sets else REPORT_40IT))
     return 0
 
 
