@@ -8,7 +8,9 @@ From each run folder the surrogate reads
   ``sealing`` (``{checked, sealed, ...}``);
 * ``design.npz``: ``r``, the filtered variables ``(m, *grid shape)``, and
   ``materials``, their names in cascade order (without it, the names of
-  ``config.json``'s ``scene.materials``).
+  ``config.json``'s ``scene.materials``);
+* ``response.json`` and ``response.npz`` (only when asked for,
+  ``response=True``): the actuated response and surface (:mod:`surrogate.response`).
 
 The fields go onto the canonical grid (:func:`surrogate.resample.to_canonical`)
 as channels of :func:`surrogate.features.cascade_occupancy` (or the raw
@@ -28,8 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from surrogate.errors import SurrogateError
-from surrogate.features import CHANNEL_MODES, DESIGN_SCALARS, FeatureSpec, cascade_occupancy
+from surrogate.features import CHANNEL_MODES, FeatureSpec, cascade_occupancy
 from surrogate.resample import CANONICAL_SHAPE, to_canonical
+from surrogate.response import ActuatedSurface, read_response, read_surface, response_scalars
 
 __all__ = ["DesignRecord", "design_materials", "design_record", "read_design", "read_designs"]
 
@@ -45,7 +48,8 @@ class DesignRecord:
     materials : tuple of str
         The design's own materials, in cascade order (channel order of ``fields``).
     scalars : dict of str to float
-        :data:`surrogate.features.DESIGN_SCALARS`.
+        :data:`surrogate.features.DESIGN_SCALARS`, and :data:`surrogate.response.RESPONSE_SCALARS`
+        when the design was read with its response.
     volume_fraction, volume_mm3 : dict of str to float
         Per material: mean of its variable, and volume after the 0.5 threshold.
     fields : ndarray of float32
@@ -55,7 +59,9 @@ class DesignRecord:
     channels : str
         What ``fields`` holds (``'occupancy'`` or ``'variables'``).
     digest : str
-        SHA-256 of the scalars and fields: changes whenever the design's data does.
+        SHA-256 of the scalars, fields and surface: changes whenever the design's data does.
+    surface : ActuatedSurface or None
+        The actuated surface (read with ``response=True``).
     """
 
     design_id: str
@@ -67,6 +73,7 @@ class DesignRecord:
     source_shape: tuple[int, ...]
     channels: str
     digest: str
+    surface: ActuatedSurface | None = None
 
     def scalar_vector(self, spec: FeatureSpec) -> np.ndarray:
         """The design's scalars in ``spec.scalar_names`` order (absent materials: 0)."""
@@ -74,7 +81,11 @@ class DesignRecord:
         if extra:
             raise SurrogateError(f"design {self.design_id}: material(s) {extra} are not among the model's "
                                  f"materials {list(spec.materials)}; retrain with designs that use them")
-        vals = [self.scalars[k] for k in DESIGN_SCALARS]
+        absent = [k for k in spec.design_scalar_names if k not in self.scalars]
+        if absent:
+            raise SurrogateError(f"design {self.design_id} was read without {absent}; the model uses the actuated "
+                                 "response: read the design with response=True")
+        vals = [self.scalars[k] for k in spec.design_scalar_names]
         vals += [self.volume_fraction.get(m, 0.0) for m in spec.materials]
         vals += [self.volume_mm3.get(m, 0.0) for m in spec.materials]
         return np.asarray(vals, dtype=np.float64)
@@ -125,7 +136,7 @@ def design_materials(run_dir: Path, npz_names: list[str] | None, n: int, where: 
 
 
 def read_design(run_dir: str | Path, resolution: tuple[int, int, int] = CANONICAL_SHAPE,
-                channels: str = "occupancy") -> DesignRecord:
+                channels: str = "occupancy", response: bool = False) -> DesignRecord:
     """Read one run folder.
 
     Parameters
@@ -136,6 +147,8 @@ def read_design(run_dir: str | Path, resolution: tuple[int, int, int] = CANONICA
         Canonical grid of the channels.
     channels : {'occupancy', 'variables'}
         Channel definition (:mod:`surrogate.features`).
+    response : bool
+        Also read ``response.json`` (the actuated response's scalars join the design's).
 
     Raises
     ------
@@ -167,12 +180,15 @@ def read_design(run_dir: str | Path, resolution: tuple[int, int, int] = CANONICA
         raise SurrogateError(f"{where}/design.npz: 'r' must be finite with shape (m, nx, nz) or (m, nx, ny, nz), "
                              f"got {r.shape}")
     materials = design_materials(run_dir, names, r.shape[0], where)
-    return design_record(run_dir.name, r, materials, result, resolution, channels, where)
+    extra = response_scalars(read_response(run_dir)) if response else None
+    surface = read_surface(run_dir) if response else None
+    return design_record(run_dir.name, r, materials, result, resolution, channels, where, extra, surface)
 
 
 def design_record(design_id: str, r: np.ndarray, materials: tuple[str, ...], result: dict,
                   resolution: tuple[int, int, int] = CANONICAL_SHAPE, channels: str = "occupancy",
-                  where: str | None = None) -> DesignRecord:
+                  where: str | None = None, response: dict[str, float] | None = None,
+                  surface: ActuatedSurface | None = None) -> DesignRecord:
     """Build a :class:`DesignRecord` from a design's filtered fields ``r`` and its ``result.json`` contents.
 
     Parameters
@@ -189,6 +205,10 @@ def design_record(design_id: str, r: np.ndarray, materials: tuple[str, ...], res
         Canonical grid and channel mode.
     where : str, optional
         Name of the design in error messages.
+    response : dict, optional
+        The actuated response's model inputs (:func:`surrogate.response.response_scalars`).
+    surface : ActuatedSurface, optional
+        The actuated surface (contact features).
     """
     where = where or f"design {design_id}"
     if channels not in CHANNEL_MODES:
@@ -206,6 +226,7 @@ def design_record(design_id: str, r: np.ndarray, materials: tuple[str, ...], res
     checked = bool(sealing.get("checked", "sealed" in sealing))
     scalars["sealed"] = float(bool(sealing.get("sealed", False))) if checked else 0.0
     scalars["sealing_checked"] = float(checked)
+    scalars.update(response or {})
     vf = result.get("volume_fractions")
     tv = result.get("threshold_volumes")
     if not isinstance(vf, dict) or not isinstance(tv, dict):
@@ -222,13 +243,16 @@ def design_record(design_id: str, r: np.ndarray, materials: tuple[str, ...], res
     h = hashlib.sha256()
     h.update(json.dumps([list(materials), scalars, volume_fraction, volume_mm3, channels], sort_keys=True).encode())
     h.update(np.ascontiguousarray(canon).tobytes())
+    if surface is not None:
+        h.update(surface.digest_bytes())
     return DesignRecord(design_id, tuple(materials), scalars, volume_fraction, volume_mm3, canon,
-                        tuple(r.shape[1:]), channels, h.hexdigest())
+                        tuple(r.shape[1:]), channels, h.hexdigest(), surface)
 
 
 def read_designs(designs_dir: str | Path, design_ids: Iterable[str],
                  resolution: tuple[int, int, int] = CANONICAL_SHAPE,
-                 channels: str = "occupancy", on_missing: str = "error") -> dict[str, DesignRecord]:
+                 channels: str = "occupancy", on_missing: str = "error", response: bool = False
+                 ) -> dict[str, DesignRecord]:
     """Read the run folders ``designs_dir / design_id`` of the given designs.
 
     Parameters
@@ -236,6 +260,8 @@ def read_designs(designs_dir: str | Path, design_ids: Iterable[str],
     on_missing : {'error', 'drop'}
         What a design id without a run folder does: raise (naming up to five
         of them), or leave it out of the result.
+    response : bool
+        Also read each folder's ``response.json`` (:func:`read_design`).
     """
     root = Path(designs_dir)
     if not root.is_dir():
@@ -251,4 +277,4 @@ def read_designs(designs_dir: str | Path, design_ids: Iterable[str],
         more = f" and {len(absent) - 5} more" if len(absent) > 5 else ""
         raise SurrogateError(f"design archive {root}: no run folder for design_id {absent[:5]}{more}; "
                              "give the archive that holds them (--designs)")
-    return {i: read_design(root / i, resolution, channels) for i in ids if i not in absent}
+    return {i: read_design(root / i, resolution, channels, response) for i in ids if i not in absent}

@@ -22,9 +22,11 @@ from pathlib import Path
 import numpy as np
 
 from surrogate.archive import DesignRecord, read_designs
+from surrogate.contact import contact_features
 from surrogate.errors import SurrogateError
 from surrogate.features import POSE_COLUMNS, FeatureSpec, scene_features
 from surrogate.resample import CANONICAL_SHAPE
+from surrogate.response import RESPONSE_SCALARS
 from surrogate.schema import LOG_COLUMNS, OBJECTS, read_log_store
 
 __all__ = ["ROW_COLUMNS", "GraspDataset", "assemble", "build_dataset", "query_dataset"]
@@ -165,7 +167,9 @@ def _infer_spec(records: Mapping[str, DesignRecord]) -> FeatureSpec:
     for r in records.values():
         if tuple(r.fields.shape[1:]) != res or r.channels != first.channels:
             raise SurrogateError("designs were read at different resolutions or channel modes; read them with one spec")
-    return FeatureSpec(tuple(mats), res, first.channels, OBJECTS)
+    response = all(r.surface is not None and all(k in r.scalars for k in RESPONSE_SCALARS)
+                   for r in records.values())
+    return FeatureSpec(tuple(mats), res, first.channels, OBJECTS, response)
 
 
 def assemble(rows: Mapping[str, np.ndarray], records: Mapping[str, DesignRecord], spec: FeatureSpec | None = None,
@@ -205,6 +209,9 @@ def assemble(rows: Mapping[str, np.ndarray], records: Mapping[str, DesignRecord]
     voxels = np.stack([records[i].voxels(spec) for i in ids])
     digests = tuple(records[i].digest for i in ids)
     scene = scene_features(cols, spec)
+    if spec.response:
+        surfaces = {i: records[i].surface for i in ids if records[i].surface is not None}
+        scene = np.concatenate([scene, contact_features(cols, surfaces)], axis=1)
     y = np.asarray(cols["force_N"], dtype=np.float64)
     return GraspDataset(spec, ids, digests, scalars, voxels, design_index, scene, y, cols,
                         _fingerprint(spec, cols, ids, digests), tuple(log_files))
@@ -212,7 +219,7 @@ def assemble(rows: Mapping[str, np.ndarray], records: Mapping[str, DesignRecord]
 
 def build_dataset(log_dirs: Sequence[str | Path], designs_dir: str | Path, spec: FeatureSpec | None = None, *,
                   resolution: tuple[int, int, int] = CANONICAL_SHAPE, channels: str = "occupancy",
-                  on_missing_design: str = "error") -> GraspDataset:
+                  on_missing_design: str = "error", response: bool = False) -> GraspDataset:
     """Read the log store(s) and the designs they name, and join them.
 
     Parameters
@@ -223,8 +230,9 @@ def build_dataset(log_dirs: Sequence[str | Path], designs_dir: str | Path, spec:
         The design archive: ``designs_dir / design_id`` is a run folder.
     spec : FeatureSpec, optional
         A model's spec (to predict with it); by default inferred from the designs.
-    resolution, channels : optional
-        Canonical grid and channel mode when ``spec`` is not given.
+    resolution, channels, response : optional
+        Canonical grid, channel mode and whether to use the designs' actuated response
+        (``response.json``, :mod:`surrogate.response`) when ``spec`` is not given.
     on_missing_design : {'error', 'drop'}
         Grasps of designs absent from the archive: fail, or drop those rows.
 
@@ -235,8 +243,9 @@ def build_dataset(log_dirs: Sequence[str | Path], designs_dir: str | Path, spec:
     """
     logs = read_log_store(log_dirs)
     if spec is not None:
-        resolution, channels = spec.resolution, spec.channels
-    records = read_designs(designs_dir, logs.columns["design_id"].tolist(), resolution, channels, on_missing_design)
+        resolution, channels, response = spec.resolution, spec.channels, spec.response
+    records = read_designs(designs_dir, logs.columns["design_id"].tolist(), resolution, channels, on_missing_design,
+                           response)
     cols = logs.columns
     keep = np.isin(cols["design_id"], list(records))
     if not keep.all():

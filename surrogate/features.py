@@ -10,12 +10,19 @@ Design scalars (one row per design)::
     strain_energy_mJ, log10_strain_energy_mJ, output_displacement_mm, energy_loss, sealed, sealing_checked,
     volume_fraction_<material>..., volume_mm3_<material>...
 
+and, with ``response=True``, the actuated response (:data:`surrogate.response.RESPONSE_SCALARS`)::
+
+    leak_ratio, vacuum_magnitude_kPa, log10_stroke_per_kPa_mm, log10_collapsed_stroke_mm
+
 SE spans orders of magnitude between designs (the paper's range is 0.003 to
 0.2 mJ), so it also enters as :math:`\\log_{10} \\max(SE, 10^{-12})`.
 
 Scene features (one row per grasp)::
 
     object_<name>... (one-hot), dx_mm, dy_mm, tx_deg, ty_deg, log1p_cycle, vacuum_kPa
+
+and, with ``response=True``, the contact features of the actuated gripper and
+the object at the grasp's pose (:data:`surrogate.contact.CONTACT_FEATURES`).
 
 Channels (``channels``):
 
@@ -34,8 +41,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from surrogate.contact import CONTACT_FEATURES
 from surrogate.errors import SurrogateError
 from surrogate.resample import CANONICAL_SHAPE
+from surrogate.response import RESPONSE_SCALARS
 from surrogate.schema import OBJECTS
 
 __all__ = ["CHANNEL_MODES", "DESIGN_SCALARS", "POSE_COLUMNS", "FeatureSpec", "cascade_occupancy",
@@ -71,12 +80,17 @@ class FeatureSpec:
         What a channel holds (module docstring).
     objects : tuple of str
         Object names of the one-hot columns.
+    response : bool
+        Whether the design scalars include the actuated response and the scene the contact features
+        (:mod:`surrogate.response`, :mod:`surrogate.contact`; each run folder's ``response.json`` and
+        ``response.npz``).
     """
 
     materials: tuple[str, ...]
     resolution: tuple[int, int, int] = CANONICAL_SHAPE
     channels: str = "occupancy"
     objects: tuple[str, ...] = field(default=OBJECTS)
+    response: bool = False
 
     def __post_init__(self) -> None:
         mats = tuple(str(m) for m in self.materials)
@@ -92,6 +106,8 @@ class FeatureSpec:
             raise SurrogateError(f"feature spec: objects must be distinct names, got {list(objs)}")
         object.__setattr__(self, "materials", mats)
         object.__setattr__(self, "resolution", res)
+        if not isinstance(self.response, bool):
+            raise SurrogateError(f"feature spec: response must be true or false, got {self.response!r}")
         object.__setattr__(self, "objects", objs)
 
     @property
@@ -99,34 +115,44 @@ class FeatureSpec:
         return len(self.materials)
 
     @property
+    def design_scalar_names(self) -> tuple[str, ...]:
+        """The material-independent design scalars: :data:`DESIGN_SCALARS`, then the response's if used."""
+        return DESIGN_SCALARS + (RESPONSE_SCALARS if self.response else ())
+
+    @property
     def scalar_names(self) -> tuple[str, ...]:
-        return (DESIGN_SCALARS + tuple(f"volume_fraction_{m}" for m in self.materials)
+        return (self.design_scalar_names + tuple(f"volume_fraction_{m}" for m in self.materials)
                 + tuple(f"volume_mm3_{m}" for m in self.materials))
 
     @property
     def scene_names(self) -> tuple[str, ...]:
-        return tuple(f"object_{o}" for o in self.objects) + POSE_COLUMNS + ("log1p_cycle", "vacuum_kPa")
+        return (tuple(f"object_{o}" for o in self.objects) + POSE_COLUMNS + ("log1p_cycle", "vacuum_kPa")
+                + (CONTACT_FEATURES if self.response else ()))
 
     @property
     def tabular_names(self) -> tuple[str, ...]:
         return self.scalar_names + self.scene_names
 
     def to_dict(self) -> dict:
-        return {"materials": list(self.materials), "resolution": list(self.resolution),
-                "channels": self.channels, "objects": list(self.objects)}
+        out = {"materials": list(self.materials), "resolution": list(self.resolution),
+               "channels": self.channels, "objects": list(self.objects)}
+        if self.response:  # absent when false: specs (and data fingerprints) of earlier models stay as they were
+            out["response"] = True
+        return out
 
     @classmethod
     def from_dict(cls, data: Mapping) -> FeatureSpec:
-        extra = sorted(set(data) - {"materials", "resolution", "channels", "objects"})
+        extra = sorted(set(data) - {"materials", "resolution", "channels", "objects", "response"})
         if extra or "materials" not in data:
             raise SurrogateError(f"feature spec: unknown key(s) {extra} or no 'materials'; "
-                                 "give materials, resolution, channels, objects")
+                                 "give materials, resolution, channels, objects, response")
         return cls(tuple(data["materials"]), tuple(data.get("resolution", CANONICAL_SHAPE)),
-                   str(data.get("channels", "occupancy")), tuple(data.get("objects", OBJECTS)))
+                   str(data.get("channels", "occupancy")), tuple(data.get("objects", OBJECTS)),
+                   data.get("response", False))
 
 
 def scene_features(columns: Mapping[str, np.ndarray], spec: FeatureSpec) -> np.ndarray:
-    """Scene matrix (``(n, len(spec.scene_names))``, float64) of grasp rows: object one-hot, pose, cycle, vacuum.
+    """Scene matrix of grasp rows without the contact features: object one-hot, pose, cycle, vacuum (float64).
 
     The cycle count enters as :math:`\\log(1 + c)`: wear is fast early and slow later.
     """

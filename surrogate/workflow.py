@@ -33,6 +33,7 @@ from surrogate.baselines import PaperLinear
 from surrogate.dataset import build_dataset, query_dataset
 from surrogate.errors import SurrogateError
 from surrogate.evaluation import cross_val_predict
+from surrogate.features import FeatureSpec
 from surrogate.metrics import finite_or_none, summarize
 from surrogate.registry import Registry, is_better
 from surrogate.report import write_report
@@ -91,7 +92,7 @@ def _scored(name: str, model, dataset, splits, train_mask=None) -> tuple[dict, t
 def retrain(log_dirs: Sequence[str | Path], designs_dir: str | Path | None, registry_root: str | Path, *,
             kind: str = DEFAULT_KIND, params: Mapping[str, Any] | None = None, n_folds: int = 5, seed: int = 0,
             split: str = "design", metric: str = "rmse", min_gain: float = 0.0, force_promote: bool = False,
-            report_dir: str | Path | None = None) -> dict:
+            report_dir: str | Path | None = None, response: bool | None = None) -> dict:
     """Train on every log so far plus ``log_dirs``, compare with the current model, store, maybe promote.
 
     Parameters
@@ -113,6 +114,9 @@ def retrain(log_dirs: Sequence[str | Path], designs_dir: str | Path | None, regi
         Promote whatever the comparison says.
     report_dir : path, optional
         Also write the report there.
+    response : bool, optional
+        Give the new model the designs' actuated response (``response.json``, :mod:`surrogate.response`);
+        default: as the current model has it (none: no). The current model is refit with its own features.
 
     Returns
     -------
@@ -129,7 +133,11 @@ def retrain(log_dirs: Sequence[str | Path], designs_dir: str | Path | None, regi
         raise SurrogateError("no design archive: give --designs DIR (the folder of run folders)")
     designs = str(Path(designs).resolve())
     model = make_model(kind, _with_seed(kind, params, seed))
-    dataset = build_dataset(logs, designs)
+    current = registry.current()
+    card = registry.card(current) if current is not None else {}
+    current_response = FeatureSpec.from_dict(card["feature_spec"]).response if "feature_spec" in card else False
+    response = current_response if response is None else bool(response)
+    dataset = build_dataset(logs, designs, response=response)
     splits, split_info = _splits(dataset, split, n_folds, seed)
 
     new_entry, new_pred = _scored(f"new ({kind})", model, dataset, splits)
@@ -137,22 +145,21 @@ def retrain(log_dirs: Sequence[str | Path], designs_dir: str | Path | None, regi
         raise SurrogateError(f"the new model cannot be cross-validated: {new_entry['error']}")
     entries = [new_entry]
     notes = []
-    current = registry.current()
     cur_entry = None
     if current is not None:
-        card = registry.card(current)
+        cur_data = dataset if current_response == response else build_dataset(logs, designs, response=current_response)
         hashes = [f["sha256"][:16] for f in (card.get("data") or {}).get("log_files", [])]
-        mask = np.isin(dataset.rows["source"], hashes)
+        mask = np.isin(cur_data.rows["source"], hashes)
         name = f"current {current} ({card['kind']}), refit on its own logs"
         if not mask.any():
             mask, name = None, f"current {current} ({card['kind']}), refit on all logs"
             notes.append(f"none of {current}'s log files is among today's logs; its recipe was refit on all of them")
-        cur_entry, _ = _scored(name, registry.recipe(current), dataset, splits, mask)
+        cur_entry, _ = _scored(name, registry.recipe(current), cur_data, splits, mask)
         if cur_entry["metrics"] is None and mask is not None:
             notes.append(f"{current} could not be refit on its own logs alone ({cur_entry['error']}); "
                          "its recipe was refit on all logs")
             cur_entry, _ = _scored(f"current {current} ({card['kind']}), refit on all logs",
-                                   registry.recipe(current), dataset, splits)
+                                   registry.recipe(current), cur_data, splits)
         entries.append(cur_entry)
     base_entry, _ = _scored("paper linear fit (SE, D at the centre pose)", PaperLinear(), dataset, splits)
     entries.append(base_entry)
@@ -241,7 +248,7 @@ def predict_designs(run_dirs: Sequence[str | Path], registry_root: str | Path, v
         raise SurrogateError(f"objects {bad or list(objects)}: choose among {list(spec.objects)}")
     if vacuum_kPa is None:
         vacuum_kPa = float((card.get("data") or {}).get("vacuum_kPa_median") or -60.0)
-    records = [read_design(p, spec.resolution, spec.channels) for p in run_dirs]
+    records = [read_design(p, spec.resolution, spec.channels, spec.response) for p in run_dirs]
     dataset = query_dataset(records, spec, objects, cycle=cycle, vacuum_kPa=vacuum_kPa)
     mean, std = model.predict(dataset)
     where = {(d, o): i for i, (d, o) in enumerate(zip(dataset.groups.tolist(), dataset.objects.tolist(),

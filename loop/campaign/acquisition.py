@@ -125,7 +125,11 @@ class SurrogateScorer:
         from surrogate.dataset import query_dataset
 
         spec = self.model.spec_
-        records = [read_design(p, spec.resolution, spec.channels) for p in run_dirs]
+        if spec.response:
+            from loop.lab.response import ensure_responses
+
+            ensure_responses(run_dirs, self.lab.virtual, self.lab.vacuum_kPa)
+        records = [read_design(p, spec.resolution, spec.channels, spec.response) for p in run_dirs]
         cycle = self.lab.durability_cycles if objective.kind == "durable" else 0
         means, stds = [], []
         for pose in self._poses(objective):

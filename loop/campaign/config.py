@@ -52,6 +52,8 @@ Every key, with its default (relative paths are relative to the config file)::
     min_gain = 0.0
     min_cv_r2 = 0.0                # score by the surrogate only once its cross-validated R^2 exceeds this
                                    # (before: the prior); "off" uses any promoted surrogate
+    response = false               # also learn from the designs' actuated response and contact features
+                                   # (gripforge lab respond; written for every design the loop meets)
     # [surrogate.params] ...       model parameters
 
     [lab]
@@ -254,6 +256,7 @@ class SurrogateConfig:
     min_gain: float = 0.0
     enabled: bool = True
     min_cv_r2: float | None = 0.0
+    response: bool = False
 
 
 @dataclass(frozen=True)
@@ -330,7 +333,8 @@ class CampaignConfig:
             "surrogate": {"kind": self.surrogate.kind, "params": dict(self.surrogate.params),
                           "folds": self.surrogate.folds, "metric": self.surrogate.metric,
                           "min_gain": self.surrogate.min_gain, "enabled": self.surrogate.enabled,
-                          "min_cv_r2": self.surrogate.min_cv_r2},
+                          "min_cv_r2": self.surrogate.min_cv_r2,
+                          **({"response": True} if self.surrogate.response else {})},
             "lab": {"backend": lab.backend, "objects": list(lab.objects), "repeats": lab.repeats,
                     "poses": lab.poses if isinstance(lab.poses, str) else list(lab.poses),
                     "vacuum_kPa": lab.vacuum_kPa, "durability_cycles": lab.durability_cycles,
@@ -466,7 +470,7 @@ def _surrogate(top: _Table, open_loop: bool) -> SurrogateConfig:
     from surrogate.registry import METRICS
 
     t = top.sub("surrogate")
-    t.check({"kind", "params", "folds", "metric", "min_gain", "min_cv_r2"})
+    t.check({"kind", "params", "folds", "metric", "min_gain", "min_cv_r2", "response"})
     kind = t.choice("kind", tuple(sorted(MODEL_KINDS)), "gradient_boosting")
     params = t.get("params", dict, {})
     folds = t.positive("folds", 5)
@@ -478,7 +482,8 @@ def _surrogate(top: _Table, open_loop: bool) -> SurrogateConfig:
     if isinstance(raw, str) and raw != "off":
         raise t.fail("min_cv_r2", f'must be a number or "off", got {raw!r}')
     min_cv_r2 = None if raw == "off" else t.get("min_cv_r2", float, 0.0)
-    return SurrogateConfig(kind, dict(params), folds, metric, min_gain, enabled=not open_loop, min_cv_r2=min_cv_r2)
+    return SurrogateConfig(kind, dict(params), folds, metric, min_gain, enabled=not open_loop, min_cv_r2=min_cv_r2,
+                           response=t.get("response", bool, False))
 
 
 def _lab(top: _Table, base: Path) -> LabConfig:

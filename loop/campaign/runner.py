@@ -723,10 +723,15 @@ class Campaign:
                 return {"version": versions[-1], "current": reg.current(), "reused": True,
                         "promoted": reg.current() == versions[-1]}
         sc = cfg.surrogate
+        if sc.response:
+            from loop.lab.response import ensure_responses
+
+            ensure_responses([Path(self.paths.designs) / d for d in sorted(designs)], cfg.lab.virtual,
+                             cfg.lab.vacuum_kPa)
         try:
             out = retrain([self.paths.store], self.paths.designs, self.paths.registry, kind=sc.kind,
                           params=sc.params, n_folds=min(sc.folds, len(designs)), seed=cfg.seed + k, split="design",
-                          metric=sc.metric, min_gain=sc.min_gain)
+                          metric=sc.metric, min_gain=sc.min_gain, response=sc.response)
         except SurrogateError as exc:
             return {"error": str(exc)}
         return {"version": out["version"], "promoted": out["promoted"], "reason": out["reason"],

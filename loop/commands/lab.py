@@ -7,6 +7,7 @@
     gripforge lab import LOGS... [--store DIR] [--designs DIR]
     gripforge lab emulate PLAN [--designs DIR] [--out LOG] [--seed S] [--config TOML]
     gripforge lab report (LOGS... | --store DIR) [--designs DIR] [--out DIR] [--object sphere]
+    gripforge lab respond (DESIGNS_DIR | RUN_DIR)... [--vacuum-kPa -74] [--config TOML]
 """
 
 from __future__ import annotations
@@ -132,6 +133,42 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_folders(paths: list[str]) -> list[Path]:
+    """Run folders named by ``paths``: each a run folder itself or a design archive (its run folders)."""
+    from loop.lab.archive import DesignArchive
+
+    out: list[Path] = []
+    for text in paths:
+        p = Path(text)
+        if (p / "config.json").is_file() and (p / "design.npz").is_file():
+            out.append(p)
+        elif p.is_dir():
+            found = [p / d for d in DesignArchive(p).ids()]
+            if not found:
+                raise LoopError(f"{p}: neither a run folder (config.json, design.npz) nor a folder of run folders")
+            out += found
+        else:
+            raise LoopError(f"{p}: no such folder; give run folders or the design archive that holds them")
+    return out
+
+
+def cmd_respond(args: argparse.Namespace) -> int:
+    """Write the actuated response (``response.json``) into run folders that lack a current one."""
+    from loop.lab.response import ensure_responses
+    from loop.lab.virtual_config import load_config
+
+    dirs = run_folders(args.designs)
+    cfg = load_config(args.config)
+
+    def progress(done: int, total: int) -> None:
+        if done % 50 == 0 or done == total:
+            print(f"  {done}/{total} run folders", flush=True)
+
+    written = ensure_responses(dirs, cfg, args.vacuum_kPa, progress)
+    print(f"actuated response at {args.vacuum_kPa:g} kPa: wrote {written}, {len(dirs) - written} already current")
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``lab`` with its sub-commands ``plan``, ``import``, ``emulate`` and ``report``."""
     lab = subparsers.add_parser("lab", help="grasp test plans, log import, the virtual lab, reports",
@@ -175,3 +212,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--object", default="sphere", help="object of the force-versus-simulation fit")
     p.add_argument("--durability-cycles", type=int, default=250, help="start cycle of the durability retest")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("respond", help="simulate each design's actuated response (response.json) for the surrogate")
+    p.add_argument("designs", nargs="+", metavar="DESIGNS", help="design archive(s) or run folder(s)")
+    p.add_argument("--vacuum-kPa", dest="vacuum_kPa", type=float, default=-74.0, help="vacuum set point (gauge)")
+    p.add_argument("--config", help="TOML with a [virtual_lab] table (the mechanics' settings)")
+    p.set_defaults(func=cmd_respond)

@@ -4,7 +4,8 @@
 
     gripforge surrogate retrain --logs DIR [DIR ...] [--designs DIR] [--registry DIR] [--model KIND]
                                 [--params JSON] [--folds 5] [--split design|round] [--seed 0]
-                                [--metric rmse|mae|nll|r2] [--min-gain 0] [--promote] [--report DIR] [--json]
+                                [--metric rmse|mae|nll|r2] [--min-gain 0] [--promote] [--report DIR]
+                                [--response | --no-response] [--json]
     gripforge surrogate evaluate [--logs DIR ...] [--designs DIR] [--registry DIR] [--version vN]
                                  [--report DIR] [--json]
     gripforge surrogate predict RUN_DIR [RUN_DIR ...] [--registry DIR] [--version vN]
@@ -48,9 +49,16 @@ def _fmt_metrics(m: dict | None) -> str:
 def cmd_retrain(args: argparse.Namespace) -> int:
     from surrogate.workflow import retrain
 
+    if args.response and args.designs:
+        from loop.commands.lab import run_folders
+        from loop.lab.response import ensure_responses
+
+        written = ensure_responses(run_folders([args.designs]))
+        if written:
+            print(f"actuated response written for {written} design(s)")
     out = retrain(args.logs, args.designs, args.registry, kind=args.model, params=_params(args.params),
                   n_folds=args.folds, seed=args.seed, split=args.split, metric=args.metric, min_gain=args.min_gain,
-                  force_promote=args.promote, report_dir=args.report)
+                  force_promote=args.promote, report_dir=args.report, response=args.response)
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
@@ -135,6 +143,9 @@ def register(subparsers) -> None:
                    help="relative improvement required to promote (default 0)")
     r.add_argument("--promote", action="store_true", help="promote the new model whatever the comparison says")
     r.add_argument("--report", help="also write the report into this folder")
+    r.add_argument("--response", action=argparse.BooleanOptionalAction, default=None,
+                   help="use the designs' actuated response (response.json; written where missing when --designs "
+                        "is given) as inputs (default: as the current model)")
     r.add_argument("--json", action="store_true", help="print one JSON object")
     r.set_defaults(func=_guarded(cmd_retrain))
 

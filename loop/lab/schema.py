@@ -44,6 +44,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from fem.geometry.grasp_objects import OBJECT_DIMENSIONS
 from loop.errors import LoopError
 
 __all__ = ["ARROW_SCHEMA", "COLUMNS", "FAILURE_MODES", "KEY_COLUMNS", "OBJECTS", "SCHEMA_NAME", "BadRow",
@@ -53,11 +54,7 @@ __all__ = ["ARROW_SCHEMA", "COLUMNS", "FAILURE_MODES", "KEY_COLUMNS", "OBJECTS",
 SCHEMA_NAME = "gripforge.grasplog/1"
 
 #: The paper's test objects (METHOD.md section 8), dimensions in mm.
-OBJECTS: dict[str, dict[str, float]] = {
-    "sphere": {"radius_mm": 18.5},
-    "cube": {"side_mm": 18.5},
-    "coin": {"radius_mm": 28.65},
-}
+OBJECTS: dict[str, dict[str, float]] = OBJECT_DIMENSIONS
 #: Failure modes with a fixed meaning; any other lower-case word is accepted as a rig's own mode.
 FAILURE_MODES = ("", "slip", "no_contact", "torn", "leak")
 

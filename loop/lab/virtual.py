@@ -74,7 +74,7 @@ import pyarrow as pa
 from loop.errors import LoopError
 from loop.lab.archive import ArchivedDesign, DesignArchive
 from loop.lab.contact import Obstacle, contact_forces, plane_obstacle, retention
-from loop.lab.objects import GraspObject, make_object, pose_transform
+from loop.lab.objects import GraspObject, approach_height, make_object, pose_transform
 from loop.lab.schema import format_timestamp, rows_to_table
 from loop.lab.virtual_config import VirtualLabConfig
 
@@ -123,40 +123,6 @@ def _cluster(coords: np.ndarray, score: np.ndarray, area: np.ndarray, cap: int, 
     first = order[np.r_[True, inv[order][1:] != inv[order][:-1]]]
     summed = np.stack([np.bincount(inv, weights=area[:, c]) for c in range(area.shape[1])], axis=1)
     return first, summed[inv[first]]
-
-
-def approach_height(obj: GraspObject, points: np.ndarray, centre_xy: np.ndarray, rotation: np.ndarray,
-                    lift: np.ndarray, clearance: float, step: float, cap: float = np.inf) -> float:
-    """Height (mm, gripper z) of the object's centre when the gripper's approach stops.
-
-    The object (centre ``(x, y)`` fixed, orientation ``rotation``, standing on a table normal to
-    ``lift`` through its lowest point) rises along the gripper's axis until its surface, or the table,
-    comes within ``clearance`` of a solid point, or until it reaches ``cap`` (the grasp point).
-    """
-    cx, cy = float(centre_xy[0]), float(centre_xy[1])
-    h = obj.half_height_mm
-    # table: (p - c) . d + h >= clearance for every solid point p, with c = (cx, cy, s)
-    table = float(np.min(points @ lift - cx * lift[0] - cy * lift[1] + h - clearance) / lift[2])
-    top = min(cap, table)
-    horiz = np.hypot(points[:, 0] - cx, points[:, 1] - cy)
-    near = points[horiz <= obj.bounding_radius_mm + clearance]
-    if near.shape[0] == 0:
-        return top
-
-    def clear(z: float) -> bool:
-        phi, _ = obj.signed_distance(near, np.array([cx, cy, z]), rotation)
-        return bool(phi.min() >= clearance)
-
-    if clear(top):
-        return top
-    lo = float(near[:, 2].min()) - obj.bounding_radius_mm - clearance - step
-    while lo + step < top and clear(lo + step):
-        lo += step
-    hi = min(lo + step, top)
-    for _ in range(30):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if clear(mid) else (lo, mid)
-    return lo
 
 
 class GraspModel:

@@ -1,0 +1,125 @@
+"""Contact features: the actuated gripper met with the object of each grasp.
+
+For a grasp of object :math:`O` at pose :math:`(d_x, d_y, t_x, t_y)` and a
+design's actuated surface (:class:`surrogate.response.ActuatedSurface`: nodes
+:math:`x_i`, collapsed-state displacements :math:`u_i`, areas :math:`A_i`), the
+object is placed as the lab places it (:func:`fem.geometry.grasp_objects.approach_height`:
+raised into the undeformed gripper at the centre pose until within
+:data:`CLEARANCE_MM` of the solid, at any other pose approached along the
+gripper's axis to that height plus the offset and rotation, stopping early on
+a finger). With :math:`\\phi` its signed distance (negative inside), outward
+normal :math:`n`, lift direction :math:`d`, margin :math:`m` (:data:`MARGIN_MM`),
+:math:`y_i = x_i + u_i` and the penetration :math:`p_i = \\max(0, m - \\phi(y_i))`:
+
+=============================  ===========================================================
+``approach_shortfall_mm``      :math:`h_0 - h`, how far short of the centre height the approach stops
+``near_nodes``                 :math:`\\#\\{i : \\phi(x_i) < m\\}` (undeformed)
+``near_area_mm2``              :math:`\\sum_{\\phi(x_i) < m} A_i`
+``actuated_min_gap_mm``        :math:`\\min_i \\phi(y_i)`
+``interference_mm3``           :math:`\\sum_i A_i p_i`
+``lateral_interference_mm3``   :math:`\\sum_i A_i p_i \\, \\lVert n_i - (n_i \\cdot d) d \\rVert_1`
+``top_interference_mm3``      :math:`\\sum_{n_i \\cdot d > 0} A_i p_i`, fingers on the gripper's side of the object
+                               (pressing it out of the gripper)
+``closing_mm3``                :math:`\\sum_{\\phi(x_i) < m} A_i (\\phi(x_i) - \\phi(y_i))`
+``actuated_contact_area_mm2``  :math:`\\sum_{\\phi(y_i) < m} A_i`
+``pullout<f>_interference_mm3``  the same sum with the object pulled out by :math:`f` of its travel
+                               (:data:`TRAVEL_FRACTION` of its height), for :math:`f` in 25, 50, 100 %
+``pullout<f>_blocking_mm3``    ... over nodes whose normal opposes the lift, :math:`n_i \\cdot d < 0`
+                               (fingers beyond the object's equator, in the way of the pull-out)
+``pullout<f>_nodes``           ... the number of penetrating nodes
+=============================  ===========================================================
+
+Every feature enters the models as :math:`\\operatorname{sign}(v) \\log(1 + |v|)`
+(areas and volumes span orders of magnitude). These are geometry of the
+simulated, actuated gripper and the known object; the grasp's contact forces,
+friction and pull-out are what the models learn from the logs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from fem.errors import FemError
+from fem.geometry.grasp_objects import approach_height, make_object, pose_transform
+from surrogate.errors import SurrogateError
+from surrogate.response import ActuatedSurface
+
+__all__ = ["CLEARANCE_MM", "CONTACT_FEATURES", "MARGIN_MM", "TRAVEL_FRACTION", "contact_features",
+           "grasp_contact_features"]
+
+#: Gap left when the object is raised into the undeformed gripper (the lab's default).
+CLEARANCE_MM = 0.5
+#: Distance within which a surface node counts as touching the object (the lab's default contact margin).
+MARGIN_MM = 1.5
+#: Pull-out travel as a fraction of the object's height (the lab's default).
+TRAVEL_FRACTION = 0.75
+#: Coin thickness (the paper gives only its radius; the lab's default).
+COIN_THICKNESS_MM = 3.0
+_PULLOUT = (25, 50, 100)
+#: Names of the features, in order.
+CONTACT_FEATURES: tuple[str, ...] = (
+    "approach_shortfall_mm", "near_nodes", "near_area_mm2", "actuated_min_gap_mm", "interference_mm3",
+    "lateral_interference_mm3", "top_interference_mm3", "closing_mm3", "actuated_contact_area_mm2",
+    *(f"pullout{f}_{what}" for f in _PULLOUT for what in ("interference_mm3", "blocking_mm3", "nodes")))
+
+
+def grasp_contact_features(surface: ActuatedSurface, object_name: str, pose: tuple[float, float, float, float]
+                           ) -> np.ndarray:
+    """Raw contact features (:data:`CONTACT_FEATURES`, before the log transform) of one grasp."""
+    try:
+        obj = make_object(object_name, COIN_THICKNESS_MM)
+    except FemError as exc:
+        raise SurrogateError(str(exc)) from None
+    x, a = surface.points, surface.area
+    if x.shape[0] == 0:
+        return np.zeros(len(CONTACT_FEATURES))
+    y = x + surface.displacement
+    step = 0.5 * surface.step
+    h0 = approach_height(obj, x, surface.axis, np.eye(3), np.array([0.0, 0.0, 1.0]), CLEARANCE_MM, step)
+    offset, rotation, lift = pose_transform(*pose)
+    xy = surface.axis + offset[:2]
+    h = approach_height(obj, x, xy, rotation, lift, CLEARANCE_MM, step, cap=h0)
+    centre = np.array([xy[0], xy[1], h])
+    phi_x, _ = obj.signed_distance(x, centre, rotation)
+    phi_y, n_y = obj.signed_distance(y, centre, rotation)
+    near = phi_x < MARGIN_MM
+    pen = np.maximum(0.0, MARGIN_MM - phi_y)
+    along = n_y @ lift
+    lateral = np.abs(n_y - along[:, None] * lift[None, :]).sum(axis=1)
+    out = [h0 - h, near.sum(), (a * near).sum(), phi_y.min(), (a * pen).sum(), (a * pen * lateral).sum(),
+           (a * pen * (along > 0)).sum(), ((phi_x - phi_y) * a * near).sum(), (a * (phi_y < MARGIN_MM)).sum()]
+    travel = TRAVEL_FRACTION * max(obj.height_mm, 1.0)
+    for f in _PULLOUT:
+        phi_d, n_d = obj.signed_distance(y, centre - f / 100.0 * travel * lift, rotation)
+        pen_d = np.maximum(0.0, MARGIN_MM - phi_d)
+        out += [(a * pen_d).sum(), (a * pen_d * ((n_d @ lift) < 0)).sum(), (pen_d > 0).sum()]
+    return np.asarray(out, dtype=np.float64)
+
+
+def contact_features(columns: Mapping[str, np.ndarray], surfaces: Mapping[str, ActuatedSurface]) -> np.ndarray:
+    """Transformed contact features ``(n, len(CONTACT_FEATURES))`` of grasp rows (one computation per distinct grasp).
+
+    Parameters
+    ----------
+    columns : mapping
+        Row columns ``design_id``, ``object``, ``dx_mm``, ``dy_mm``, ``tx_deg``, ``ty_deg``.
+    surfaces : mapping of str to ActuatedSurface
+        Per design id.
+    """
+    keys = list(zip(np.asarray(columns["design_id"]).tolist(), np.asarray(columns["object"]).tolist(),
+                    *(np.asarray(columns[c], dtype=np.float64).tolist() for c in ("dx_mm", "dy_mm", "tx_deg",
+                                                                                   "ty_deg")), strict=True))
+    cache: dict[tuple, np.ndarray] = {}
+    out = np.empty((len(keys), len(CONTACT_FEATURES)))
+    for i, key in enumerate(keys):
+        if key not in cache:
+            design, obj, *pose = key
+            if design not in surfaces:
+                raise SurrogateError(f"design {design} was read without its actuated surface; read it with "
+                                     "response=True")
+            raw = grasp_contact_features(surfaces[design], obj, tuple(pose))
+            cache[key] = np.sign(raw) * np.log1p(np.abs(raw))
+        out[i] = cache[key]
+    return out

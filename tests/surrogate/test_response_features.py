@@ -1,0 +1,127 @@
+"""Response features: the actuated response joins the design scalars only when asked for, and never silently."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from surrogate.contact import CONTACT_FEATURES, MARGIN_MM, grasp_contact_features
+from surrogate.dataset import build_dataset
+from surrogate.errors import SurrogateError
+from surrogate.features import DESIGN_SCALARS, FeatureSpec
+from surrogate.registry import Registry
+from surrogate.response import RESPONSE_FILE, RESPONSE_SCALARS, RESPONSE_VERSION, SURFACE_FILE, ActuatedSurface
+from surrogate.workflow import predict_designs, retrain
+
+
+def _plane(z_mm: float = 10.0, sink_mm: float = 0.0, half_mm: float = 30.0) -> ActuatedSurface:
+    """A flat face at height ``z_mm`` (1 mm^2 nodes on a 1 mm grid) that the vacuum moves down by ``sink_mm``."""
+    g = np.arange(-half_mm, half_mm + 0.5, 1.0)
+    x, y = np.meshgrid(g, g, indexing="ij")
+    pts = np.stack([x.ravel(), y.ravel(), np.full(x.size, z_mm)], axis=1)
+    disp = np.tile([0.0, 0.0, -sink_mm], (x.size, 1))
+    return ActuatedSurface(pts, disp, np.ones(x.size), np.zeros(2), 1.0)
+
+
+def _write_response(run_dir, k: int) -> None:
+    (run_dir / RESPONSE_FILE).write_text(json.dumps({
+        "version": RESPONSE_VERSION, "vacuum_set_kPa": -74.0, "leak_ratio": 1e-4 * k,
+        "vacuum_at_gripper_kPa": -74.0 + k, "stroke_per_kPa_mm": 0.1 * (k + 1), "collapsed_stroke_mm": 2.0 + k}))
+    face = _plane(sink_mm=0.1 * k)
+    np.savez(run_dir / SURFACE_FILE, points_mm=face.points, displacement_mm=face.displacement, area_mm2=face.area,
+             axis_mm=face.axis, step_mm=np.array(face.step))
+
+
+@pytest.fixture
+def responded(tmp_path, archive):
+    """A copy of the synthetic archive with a response.json in every run folder (values from the design's rank)."""
+    designs = tmp_path / "designs"
+    shutil.copytree(archive.designs, designs)
+    for k, d in enumerate(archive.ids):
+        _write_response(designs / d, k)
+    return designs
+
+
+def test_the_spec_round_trips_and_old_specs_read_as_without_response():
+    spec = FeatureSpec(("a", "b"), response=True)
+    assert FeatureSpec.from_dict(spec.to_dict()) == spec
+    assert spec.design_scalar_names == DESIGN_SCALARS + RESPONSE_SCALARS
+    assert set(RESPONSE_SCALARS) <= set(spec.scalar_names)
+    plain = FeatureSpec(("a", "b"))
+    assert "response" not in plain.to_dict()  # earlier models' specs and data fingerprints are unchanged
+    assert FeatureSpec.from_dict(plain.to_dict()).response is False
+    with pytest.raises(SurrogateError, match="response must be true or false"):
+        FeatureSpec(("a",), response="yes")
+
+
+def test_contact_features_of_a_sphere_under_a_flat_face_match_the_closed_form():
+    # the sphere (R = 18.5) rises until its top is 0.5 mm below the face at z = 10: centre at z = -9
+    sink = 1.0
+    f = dict(zip(CONTACT_FEATURES, grasp_contact_features(_plane(sink_mm=sink), "sphere", (0.0, 0.0, 0.0, 0.0)),
+                 strict=True))
+    pts = _plane().points
+    phi_x = np.linalg.norm(pts - [0.0, 0.0, -9.0], axis=1) - 18.5
+    phi_y = np.linalg.norm(pts - [0.0, 0.0, -9.0 + sink], axis=1) - 18.5
+    near = phi_x < MARGIN_MM
+    assert f["approach_shortfall_mm"] == pytest.approx(0.0, abs=1e-6)
+    assert f["near_nodes"] == near.sum() == np.sum(np.hypot(pts[:, 0], pts[:, 1]) ** 2 < 20.0**2 - 19.0**2)
+    assert f["actuated_min_gap_mm"] == pytest.approx(0.5 - sink, abs=1e-6)
+    assert f["interference_mm3"] == pytest.approx(np.maximum(0.0, MARGIN_MM - phi_y).sum(), rel=1e-6)
+    assert f["closing_mm3"] == pytest.approx((phi_x - phi_y)[near].sum(), rel=1e-6)
+    # the face is above the sphere: it presses the object out of the gripper, blocks no pull-out, and lets go
+    assert f["top_interference_mm3"] == pytest.approx(f["interference_mm3"])
+    assert f["pullout25_blocking_mm3"] == 0.0 and f["pullout100_interference_mm3"] == 0.0
+    # a face that rises away from the object touches nothing; an offset beyond the face's reach neither
+    away = dict(zip(CONTACT_FEATURES, grasp_contact_features(_plane(sink_mm=-3.0), "sphere", (0, 0, 0, 0)),
+                    strict=True))
+    assert away["interference_mm3"] == 0.0 and away["actuated_min_gap_mm"] == pytest.approx(3.5, abs=1e-6)
+    small = _plane(half_mm=4.0)
+    off = dict(zip(CONTACT_FEATURES, grasp_contact_features(small, "cube", (40.0, 0.0, 0.0, 0.0)), strict=True))
+    assert off["near_nodes"] == 0 and off["interference_mm3"] == 0.0
+
+
+def test_the_dataset_carries_the_response_columns(responded, archive):
+    ds = build_dataset([archive.logs_r1], responded, response=True)
+    assert ds.spec.response
+    names = list(ds.spec.scalar_names)
+    k = np.asarray([archive.ids.index(d) for d in ds.design_ids])
+    np.testing.assert_allclose(ds.design_scalars[:, names.index("leak_ratio")], 1e-4 * k)
+    np.testing.assert_allclose(ds.design_scalars[:, names.index("vacuum_magnitude_kPa")], 74.0 - k)
+    np.testing.assert_allclose(ds.design_scalars[:, names.index("log10_collapsed_stroke_mm")], np.log10(2.0 + k))
+    # contact features per row: the faces sink by 0.1 k mm, so the interference grows with the design's rank
+    col = list(ds.spec.scene_names).index("interference_mm3")
+    centre = ds.centre_mask() & (ds.rows["object"] == "sphere")
+    by_rank = {int(k[ds.design_index[i]]): ds.scene[i, col] for i in np.nonzero(centre)[0]}
+    ranks = sorted(by_rank)
+    assert np.all(np.diff([by_rank[r] for r in ranks]) > 0)
+    plain = build_dataset([archive.logs_r1], responded)
+    assert not plain.spec.response and plain.design_scalars.shape[1] == ds.design_scalars.shape[1] - 4
+    assert plain.scene.shape[1] == ds.scene.shape[1] - len(CONTACT_FEATURES)
+    assert plain.fingerprint != ds.fingerprint
+
+
+@pytest.mark.parametrize("name", [RESPONSE_FILE, SURFACE_FILE])
+def test_a_design_without_its_response_is_named(responded, archive, name):
+    (responded / archive.ids[3] / name).unlink()
+    with pytest.raises(SurrogateError, match=f"{archive.ids[3]}.*no {name}.*gripforge lab respond"):
+        build_dataset([archive.logs_r1], responded, response=True)
+
+
+def test_retrain_keeps_the_current_models_features_unless_told(tmp_path, responded, archive):
+    reg = tmp_path / "reg"
+    retrain([archive.logs_r1], responded, reg, kind="gradient_boosting", params={"n_estimators": 20}, n_folds=3)
+    out = retrain([], None, reg, kind="gradient_boosting", params={"n_estimators": 20}, n_folds=3, response=True,
+                  force_promote=True)
+    registry = Registry(reg)
+    assert registry.card(out["version"])["feature_spec"]["response"] is True
+    assert all(m is not None for m in out["metrics"].values())  # v1 was refit on its own (plain) features
+    again = retrain([archive.logs_r2], None, reg, kind="gradient_boosting", params={"n_estimators": 20}, n_folds=3)
+    assert registry.card(again["version"])["feature_spec"]["response"] is True  # inherited from the current v2
+    pred = predict_designs([responded / archive.ids[0]], reg, objects=["sphere"])
+    assert np.isfinite(pred["predictions"][0]["mean_N"])
+    (responded / archive.ids[0] / RESPONSE_FILE).unlink()
+    with pytest.raises(SurrogateError, match="gripforge lab respond"):
+        predict_designs([responded / archive.ids[0]], reg, objects=["sphere"])
