@@ -5,6 +5,7 @@ Usage (from the repository root; resumable, a re-run skips finished work)::
     python experiments/surrogate/make_dataset.py [--out runs/surrogate-dataset] [--workers 2]
                                                  [--designs-per-set 20] [--max-iter 40] [--no-retrain]
                                                  [--from-sets SET_DIR...] [--from-runs CAMPAIGN_DIR...]
+                                                 [--response]
 
 (the acceptance datasets of ``experiments/surrogate/README.md``: ``--from-sets`` with the baseline's five sets
 and ``--from-runs`` with the closed-loop benchmark's six campaigns)
@@ -25,8 +26,12 @@ Steps
    24: dx = dy = 10 mm; 30: tilt 15 deg / 15 deg), three repeats, no
    durability block; answered by the virtual lab (seed 0) into
    ``OUT/logs/sets/<round>.parquet`` (campaign designs: ``OUT/logs/campaigns/<round>.parquet``).
-4. **Report.** ``gripforge surrogate retrain`` with design-grouped 5-fold
-   cross-validation of the deep ensemble against the paper's linear fit,
+4. **Actuated response.** ``gripforge lab respond OUT/designs``: each design's
+   ``response.json`` / ``response.npz`` (the lab's mechanics without an object,
+   :mod:`loop.lab.response`), the inputs of ``--response`` models.
+5. **Report.** ``gripforge surrogate retrain`` with design-grouped 5-fold
+   cross-validation of the deep ensemble (with ``--response``: on the response
+   and contact features too) against the paper's linear fit,
    its report written to ``--report`` (default ``experiments/surrogate/acceptance-520/`` with ``--from-runs``,
    ``acceptance/`` with ``--from-sets`` alone, else ``acceptance-40it/``).
 
@@ -117,6 +122,12 @@ def link_archive(out: Path, designs: int, set_dirs: list[Path] | None = None) ->
     return rounds
 
 
+def default_report(from_runs: bool, from_sets: bool, response: bool) -> str:
+    """The report folder when ``--report`` is not given (``-response`` appended for ``--response``)."""
+    base = REPORT_520 if from_runs else REPORT if from_sets else REPORT_40IT
+    return f"{base}-response" if response else str(base)
+
+
 def gripforge(*args: str) -> None:
     """Run one gripforge command of this environment, stopping the script if it fails."""
     exe = Path(sys.executable).with_name("gripforge")
@@ -130,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--designs-per-set", type=int, default=20)
     parser.add_argument("--max-iter", type=int, default=40)
     parser.add_argument("--no-retrain", action="store_true")
+    parser.add_argument("--response", action="store_true",
+                        help="retrain on the actuated response and contact features too (gripforge lab respond)")
     parser.add_argument("--report", default=None,
                         help="retrain report folder (default acceptance-520/ with --from-runs, acceptance/ with "
                              "--from-sets alone, else acceptance-40it/)")
@@ -175,10 +188,12 @@ def main(argv: list[str] | None = None) -> int:
     n_designs = sum(len(v) for v in rounds.values())
     print(f"dataset: {n_designs} designs in {t_designs:.0f} s of TO, grasps emulated in {t_lab:.0f} s -> {logs}")
 
+    gripforge("lab", "respond", str(out / "designs"))
     if not args.no_retrain:
         gripforge("surrogate", "retrain", "--logs", str(logs), "--designs", str(out / "designs"),
                   "--registry", str(out / "registry"), "--folds", "5", "--report",
-                  args.report or str(REPORT_520 if args.from_runs else REPORT if args.from_sets else REPORT_40IT))
+                  args.report or default_report(args.from_runs is not None, args.from_sets is not None, args.response),
+                  *(["--response"] if args.response else ["--no-response"]))
     return 0
 
 
