@@ -65,9 +65,31 @@ CONTACT_FEATURES: tuple[str, ...] = (
     *(f"pullout{f}_{what}" for f in _PULLOUT for what in ("interference_mm3", "blocking_mm3", "nodes")))
 
 
+def _reachable(points: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
+    """Indices of ``points`` closer than ``radius`` to ``centre``."""
+    return np.nonzero(np.sum((points - centre) ** 2, axis=1) < radius**2)[0]
+
+
+def _min_distance(obj, points: np.ndarray, centre: np.ndarray, rotation: np.ndarray, chunk: int = 256) -> float:
+    """:math:`\\min_i \\phi(y_i)`, exactly, evaluating only the points whose bound :math:`|y - c| - r_b` can beat it."""
+    bound = np.linalg.norm(points - centre, axis=1) - obj.bounding_radius_mm
+    order = np.argsort(bound)
+    best = np.inf
+    for start in range(0, order.size, chunk):
+        if bound[order[start]] >= best:
+            break
+        phi, _ = obj.signed_distance(points[order[start:start + chunk]], centre, rotation)
+        best = min(best, float(phi.min()))
+    return best
+
+
 def grasp_contact_features(surface: ActuatedSurface, object_name: str, pose: tuple[float, float, float, float]
                            ) -> np.ndarray:
-    """Raw contact features (:data:`CONTACT_FEATURES`, before the log transform) of one grasp."""
+    """Raw contact features (:data:`CONTACT_FEATURES`, before the log transform) of one grasp.
+
+    Only nodes that the object's bounding sphere (:math:`\\phi \\ge |y - c| - r_b`) can bring within the margin
+    are evaluated; the others add nothing to any sum, so the features are those of every node.
+    """
     try:
         obj = make_object(object_name, COIN_THICKNESS_MM)
     except FemError as exc:
@@ -82,19 +104,28 @@ def grasp_contact_features(surface: ActuatedSurface, object_name: str, pose: tup
     xy = surface.axis + offset[:2]
     h = approach_height(obj, x, xy, rotation, lift, CLEARANCE_MM, step, cap=h0)
     centre = np.array([xy[0], xy[1], h])
-    phi_x, _ = obj.signed_distance(x, centre, rotation)
-    phi_y, n_y = obj.signed_distance(y, centre, rotation)
-    near = phi_x < MARGIN_MM
+    reach = obj.bounding_radius_mm + MARGIN_MM
+    near = _reachable(x, centre, reach)  # a superset of the nodes with phi(x) < m
+    phi_x, _ = obj.signed_distance(x[near], centre, rotation)
+    keep = phi_x < MARGIN_MM
+    near, phi_x = near[keep], phi_x[keep]
+    phi_y_near, _ = obj.signed_distance(y[near], centre, rotation)
+    touch = _reachable(y, centre, reach)  # a superset of the nodes with phi(y) < m
+    phi_y, n_y = obj.signed_distance(y[touch], centre, rotation)
     pen = np.maximum(0.0, MARGIN_MM - phi_y)
+    at = a[touch]
     along = n_y @ lift
     lateral = np.abs(n_y - along[:, None] * lift[None, :]).sum(axis=1)
-    out = [h0 - h, near.sum(), (a * near).sum(), phi_y.min(), (a * pen).sum(), (a * pen * lateral).sum(),
-           (a * pen * (along > 0)).sum(), ((phi_x - phi_y) * a * near).sum(), (a * (phi_y < MARGIN_MM)).sum()]
+    out = [h0 - h, near.size, a[near].sum(), _min_distance(obj, y, centre, rotation), (at * pen).sum(),
+           (at * pen * lateral).sum(), (at * pen * (along > 0)).sum(), ((phi_x - phi_y_near) * a[near]).sum(),
+           at[phi_y < MARGIN_MM].sum()]
     travel = TRAVEL_FRACTION * max(obj.height_mm, 1.0)
     for f in _PULLOUT:
-        phi_d, n_d = obj.signed_distance(y, centre - f / 100.0 * travel * lift, rotation)
+        pulled = centre - f / 100.0 * travel * lift
+        idx = _reachable(y, pulled, reach)
+        phi_d, n_d = obj.signed_distance(y[idx], pulled, rotation)
         pen_d = np.maximum(0.0, MARGIN_MM - phi_d)
-        out += [(a * pen_d).sum(), (a * pen_d * ((n_d @ lift) < 0)).sum(), (pen_d > 0).sum()]
+        out += [(a[idx] * pen_d).sum(), (a[idx] * pen_d * ((n_d @ lift) < 0)).sum(), (pen_d > 0).sum()]
     return np.asarray(out, dtype=np.float64)
 
 

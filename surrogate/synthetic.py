@@ -36,7 +36,7 @@ from surrogate.resample import CANONICAL_SHAPE, resample_cells
 from surrogate.schema import LOG_COLUMNS, OBJECTS, campaign_round
 
 __all__ = ["LAWS", "POSES", "force_law", "random_design", "synthetic_dataset", "synthetic_rows",
-           "write_synthetic_archive", "write_synthetic_logs"]
+           "write_synthetic_archive", "write_synthetic_logs", "write_synthetic_responses"]
 
 LAWS = ("exact_linear", "linear", "easy", "voxel", "hurdle")
 MATERIALS = ("A-30", "A-85", "A-95")
@@ -171,6 +171,42 @@ def write_synthetic_archive(root: str | Path, n_designs: int = 30, seed: int = 0
         atomic_save_npz(run / "design.npz", x=r, r=r, material_map=mat_map, materials=np.array(MATERIALS))
         ids.append(did)
     return ids
+
+
+def write_synthetic_responses(run_dirs: Sequence[str | Path], seed: int = 0, spacing_mm: float = 4.0) -> None:
+    """Write a fake actuated response (``response.json``, ``response.npz``) into each run folder.
+
+    The surface is the box of the paper's whole gripper, ``[-50, 50] x [0, 50] x [0, 100]`` mm, sampled every
+    ``spacing_mm`` on its faces (2,704 nodes at 4 mm, as many as a 4 mm design's surface), moved down by a
+    random collapsed stroke; the scalars are random in the ranges the lab's designs span.
+    """
+    from surrogate.response import RESPONSE_FILE, RESPONSE_VERSION, SURFACE_FILE
+
+    lo, hi = np.array([-50.0, 0.0, 0.0]), np.array([50.0, 50.0, 100.0])
+    faces = []
+    for axis in range(3):
+        others = [a for a in range(3) if a != axis]
+        g = [np.arange(lo[a], hi[a] + 1e-9, spacing_mm) for a in others]
+        u, v = np.meshgrid(*g, indexing="ij")
+        for side in (lo[axis], hi[axis]):
+            f = np.empty((u.size, 3))
+            f[:, axis], f[:, others[0]], f[:, others[1]] = side, u.ravel(), v.ravel()
+            faces.append(f)
+    points = np.vstack(faces)
+    rng = np.random.default_rng(seed)
+    for run in run_dirs:
+        run = Path(run)
+        stroke = float(rng.uniform(0.5, 60.0))
+        shape = np.clip(1.0 - points[:, 2] / 100.0, 0.0, 1.0)[:, None]
+        disp = stroke * shape * np.array([0.0, 0.0, -1.0])
+        atomic_save_npz(run / SURFACE_FILE, points_mm=points, displacement_mm=disp,
+                        area_mm2=np.full(points.shape[0], spacing_mm**2), axis_mm=np.array([0.0, 25.0]),
+                        step_mm=np.array(4.0))
+        atomic_write_json(run / RESPONSE_FILE, {
+            "version": RESPONSE_VERSION, "vacuum_set_kPa": -74.0, "leak_ratio": float(rng.uniform(0.0, 1e-3)),
+            "vacuum_at_gripper_kPa": float(rng.uniform(-74.0, -30.0)),
+            "stroke_per_kPa_mm": float(rng.uniform(0.5, 300)),
+            "collapsed_stroke_mm": stroke, "collapse_nodes": 0, "dropped_elements": 0, "settings": {}})
 
 
 def write_synthetic_logs(log_dir: str | Path, records: Sequence[DesignRecord], seed: int = 0, law: str = "voxel",

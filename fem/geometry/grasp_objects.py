@@ -169,8 +169,15 @@ def approach_height(obj: GraspObject, points: np.ndarray, centre_xy: np.ndarray,
     if near.shape[0] == 0:
         return top
 
+    reach2 = (obj.bounding_radius_mm + clearance) ** 2
+
     def clear(z: float) -> bool:
-        phi, _ = obj.signed_distance(near, np.array([cx, cy, z]), rotation)
+        # only points the bounding sphere brings within the clearance can fail (phi >= |q| - r_b): exact
+        centre = np.array([cx, cy, z])
+        close = near[np.sum((near - centre) ** 2, axis=1) < reach2]
+        if close.shape[0] == 0:
+            return True
+        phi, _ = obj.signed_distance(close, centre, rotation)
         return bool(phi.min() >= clearance)
 
     if clear(top):

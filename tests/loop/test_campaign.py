@@ -150,6 +150,27 @@ def test_a_finished_campaign_reruns_nothing_and_more_rounds_use_the_surrogate(ca
     assert len(calls) == 5  # round 3 only: 3 trials + 2 promotions
 
 
+def test_a_campaign_that_asks_for_response_features_writes_them_and_trains_on_them(campaign, tmp_path):
+    from surrogate.registry import Registry
+    from surrogate.response import RESPONSE_FILE, SURFACE_FILE
+
+    cfg, _, _ = campaign
+    assert "response" not in cfg.as_dict()["surrogate"]  # configs without it read (and record) as before
+    path = write_campaign(tmp_path, name="responsive")
+    path.write_text(path.read_text().replace('kind = "paper_linear"', 'kind = "gradient_boosting"\nresponse = true\n'
+                                                                      'params = {n_estimators = 10}'))
+    more = load_config(path)
+    assert more.surrogate.response and more.as_dict()["surrogate"]["response"] is True
+    run_campaign(more, log=None)
+    paths = CampaignPaths(more.campaign_dir)
+    info = paths.read_rounds()[1]["surrogate"]  # round 1 tested two designs: too few; round 2 retrained on four
+    card = Registry(paths.registry).card(info["version"])
+    assert card["kind"] == "gradient_boosting" and card["feature_spec"]["response"] is True
+    with_files = {d.name for d in Path(paths.designs).iterdir()
+                  if (d / RESPONSE_FILE).is_file() and (d / SURFACE_FILE).is_file()}
+    assert len(with_files) >= 4
+
+
 class _Killed(BaseException):
     """Stands for the process dying: not an Exception, so nothing on the way catches it."""
 

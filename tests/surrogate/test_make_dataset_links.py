@@ -43,3 +43,11 @@ def test_a_campaign_without_finished_runs_stops_the_build_naming_it(tmp_path):
     _run(tmp_path / "empty" / "designs" / "full-x", finished=False)
     with pytest.raises(SystemExit, match="empty"):
         _script().link_campaigns(tmp_path / "out", [tmp_path / "empty"])
+
+
+def test_the_default_report_folder_never_overwrites_another_acceptance_run():
+    module = _script()
+    folders = {module.default_report(runs, sets, response) for runs in (True, False) for sets in (True, False)
+               for response in (True, False)}
+    assert len(folders) == 6  # --from-runs decides over --from-sets; with --response every folder gets its twin
+    assert module.default_report(True, True, True).endswith("acceptance-520-response")

@@ -125,3 +125,15 @@ def test_retrain_keeps_the_current_models_features_unless_told(tmp_path, respond
     (responded / archive.ids[0] / RESPONSE_FILE).unlink()
     with pytest.raises(SurrogateError, match="gripforge lab respond"):
         predict_designs([responded / archive.ids[0]], reg, objects=["sphere"])
+
+
+def test_the_synthetic_responses_read_back_and_give_finite_features(tmp_path):
+    from surrogate.response import read_response, read_surface
+    from surrogate.synthetic import write_synthetic_archive, write_synthetic_responses
+
+    ids = write_synthetic_archive(tmp_path, 2, seed=0)
+    write_synthetic_responses([tmp_path / i for i in ids], seed=0)
+    surface = read_surface(tmp_path / ids[0])
+    assert 2000 < surface.points.shape[0] < 4000 and read_response(tmp_path / ids[1])["collapsed_stroke_mm"] > 0
+    f = grasp_contact_features(surface, "coin", (5.0, 0.0, 0.0, 15.0))
+    assert f.shape == (len(CONTACT_FEATURES),) and np.all(np.isfinite(f))
