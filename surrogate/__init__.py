@@ -1,12 +1,14 @@
 """Grip-force surrogates: datasets of (design, scene, grasp), baselines, torch ensembles, a registry.
 
-Layers: :mod:`surrogate` imports :mod:`fem` (IO helpers, voxel occupancy)
-and never :mod:`loop`. Public names are re-exported here and imported lazily,
+Layers: :mod:`surrogate` imports :mod:`fem` (IO helpers, voxel occupancy,
+the grasp objects) and never :mod:`loop`. Public names are re-exported here and imported lazily,
 so ``import surrogate`` does not load torch.
 
 Modules: :mod:`~surrogate.schema` (grasp-log columns, log-store reader),
 :mod:`~surrogate.archive` (run folders), :mod:`~surrogate.resample`
 (canonical voxel grid), :mod:`~surrogate.features` (feature spec),
+:mod:`~surrogate.response` (the actuated response files), :mod:`~surrogate.contact`
+(contact features of the actuated gripper and the object),
 :mod:`~surrogate.dataset`, :mod:`~surrogate.splits`, :mod:`~surrogate.baselines`,
 :mod:`~surrogate.models`, :mod:`~surrogate.evaluation`, :mod:`~surrogate.metrics`,
 :mod:`~surrogate.registry`, :mod:`~surrogate.report`, :mod:`~surrogate.workflow`,
