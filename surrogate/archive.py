@@ -148,7 +148,8 @@ def read_design(run_dir: str | Path, resolution: tuple[int, int, int] = CANONICA
     channels : {'occupancy', 'variables'}
         Channel definition (:mod:`surrogate.features`).
     response : bool
-        Also read ``response.json`` (the actuated response's scalars join the design's).
+        Also read ``response.json`` and ``response.npz`` (the actuated response's scalars join the
+        design's; its surface gives the contact features).
 
     Raises
     ------
@@ -261,7 +262,7 @@ def read_designs(designs_dir: str | Path, design_ids: Iterable[str],
         What a design id without a run folder does: raise (naming up to five
         of them), or leave it out of the result.
     response : bool
-        Also read each folder's ``response.json`` (:func:`read_design`).
+        Also read each folder's actuated response (:func:`read_design`).
     """
     root = Path(designs_dir)
     if not root.is_dir():
