@@ -27,7 +27,20 @@ normal :math:`n`, lift direction :math:`d`, margin :math:`m` (:data:`MARGIN_MM`)
 ``pullout<f>_blocking_mm3``    ... over nodes whose normal opposes the lift, :math:`n_i \\cdot d < 0`
                                (fingers beyond the object's equator, in the way of the pull-out)
 ``pullout<f>_nodes``           ... the number of penetrating nodes
+``normal_force_N``             :math:`\\sum_i f_i`, :math:`f_i = p_i / (c_i + 1 / (k_n A_i))`: each node a spring
+                               of its patch's compliance :math:`c_i` in series with the contact penalty
+                               :math:`k_n A_i` (:data:`CONTACT_STIFFNESS`), pressed in by :math:`p_i`
+``blocking_force_N``           :math:`\\sum_{n_i \\cdot d < 0} f_i`
+``lateral_force_N``            :math:`\\sum_i f_i \\sqrt{1 - (n_i \\cdot d)^2}`
+``median_compliance_mm_per_N``  the median :math:`c_i` of the surface (the design's softness)
+``pullout<f>_force_N``,        :math:`\\sum f_i` and :math:`\\sum_{n_i \\cdot d < 0} f_i` with the object pulled out
+``pullout<f>_blocking_force_N``  by :math:`f` = 25 and 50 % of its travel
 =============================  ===========================================================
+
+The spring sums are the normal forces of a contact in which the nodes do not
+push each other (no coupling through the structure) and the object does not
+move: the lab's contact solve without its coupling, its mount, friction or
+pull-out.
 
 Every feature enters the models as :math:`\\operatorname{sign}(v) \\log(1 + |v|)`
 (areas and volumes span orders of magnitude). These are geometry of the
@@ -46,7 +59,7 @@ from fem.geometry.grasp_objects import approach_height, make_object, pose_transf
 from surrogate.errors import SurrogateError
 from surrogate.response import ActuatedSurface
 
-__all__ = ["CLEARANCE_MM", "CONTACT_FEATURES", "MARGIN_MM", "TRAVEL_FRACTION", "contact_features",
+__all__ = ["CLEARANCE_MM", "CONTACT_FEATURES", "CONTACT_STIFFNESS", "MARGIN_MM", "TRAVEL_FRACTION", "contact_features",
            "grasp_contact_features"]
 
 #: Gap left when the object is raised into the undeformed gripper (the lab's default).
@@ -55,6 +68,8 @@ CLEARANCE_MM = 0.5
 MARGIN_MM = 1.5
 #: Pull-out travel as a fraction of the object's height (the lab's default).
 TRAVEL_FRACTION = 0.75
+#: Contact penalty per unit area (N/mm^2 per mm; the lab's default).
+CONTACT_STIFFNESS = 5.0
 #: Coin thickness (the paper gives only its radius; the lab's default).
 COIN_THICKNESS_MM = 3.0
 _PULLOUT = (25, 50, 100)
@@ -62,7 +77,9 @@ _PULLOUT = (25, 50, 100)
 CONTACT_FEATURES: tuple[str, ...] = (
     "approach_shortfall_mm", "near_nodes", "near_area_mm2", "actuated_min_gap_mm", "interference_mm3",
     "lateral_interference_mm3", "top_interference_mm3", "closing_mm3", "actuated_contact_area_mm2",
-    *(f"pullout{f}_{what}" for f in _PULLOUT for what in ("interference_mm3", "blocking_mm3", "nodes")))
+    *(f"pullout{f}_{what}" for f in _PULLOUT for what in ("interference_mm3", "blocking_mm3", "nodes")),
+    "normal_force_N", "blocking_force_N", "lateral_force_N", "median_compliance_mm_per_N",
+    *(f"pullout{f}_{what}" for f in _PULLOUT[:2] for what in ("force_N", "blocking_force_N")))
 
 
 def _reachable(points: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
@@ -120,13 +137,25 @@ def grasp_contact_features(surface: ActuatedSurface, object_name: str, pose: tup
            (at * pen * lateral).sum(), (at * pen * (along > 0)).sum(), ((phi_x - phi_y_near) * a[near]).sum(),
            at[phi_y < MARGIN_MM].sum()]
     travel = TRAVEL_FRACTION * max(obj.height_mm, 1.0)
+    springs = []
     for f in _PULLOUT:
         pulled = centre - f / 100.0 * travel * lift
         idx = _reachable(y, pulled, reach)
         phi_d, n_d = obj.signed_distance(y[idx], pulled, rotation)
         pen_d = np.maximum(0.0, MARGIN_MM - phi_d)
-        out += [(a[idx] * pen_d).sum(), (a[idx] * pen_d * ((n_d @ lift) < 0)).sum(), (pen_d > 0).sum()]
+        blocking = (n_d @ lift) < 0
+        out += [(a[idx] * pen_d).sum(), (a[idx] * pen_d * blocking).sum(), (pen_d > 0).sum()]
+        force = pen_d / _series(surface, idx)
+        springs += [force.sum(), force[blocking].sum()]
+    force = pen / _series(surface, touch)
+    out += [force.sum(), force[along < 0].sum(), (force * np.sqrt(np.maximum(0.0, 1.0 - along**2))).sum(),
+            float(np.median(surface.compliance)), *springs[:4]]
     return np.asarray(out, dtype=np.float64)
+
+
+def _series(surface: ActuatedSurface, idx: np.ndarray) -> np.ndarray:
+    """:math:`c_i + 1 / (k_n A_i)` of nodes ``idx`` (mm/N): the patch in series with the contact penalty."""
+    return surface.compliance[idx] + 1.0 / (CONTACT_STIFFNESS * np.maximum(surface.area[idx], 1e-12))
 
 
 def contact_features(columns: Mapping[str, np.ndarray], surfaces: Mapping[str, ActuatedSurface]) -> np.ndarray:

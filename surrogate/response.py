@@ -26,7 +26,7 @@ strokes as :math:`\\log_{10} \\max(s, 10^{-6})` (they span orders of magnitude).
 
 ``response.npz`` holds the whole gripper's exposed surface nodes
 (:class:`ActuatedSurface`): where they are, where the collapsed state moves
-them, and their tributary areas; :mod:`surrogate.contact` meets them with the
+them, their tributary areas and normal compliances; :mod:`surrogate.contact` meets them with the
 object of each grasp.
 """
 
@@ -50,7 +50,7 @@ RESPONSE_FILE = "response.json"
 #: File name of the actuated surface beside it.
 SURFACE_FILE = "response.npz"
 #: Version of the file's content (a new one is written when the simulation changes).
-RESPONSE_VERSION = 1
+RESPONSE_VERSION = 2
 #: Numeric keys the file must hold.
 RESPONSE_KEYS = ("vacuum_set_kPa", "leak_ratio", "vacuum_at_gripper_kPa", "stroke_per_kPa_mm",
                  "collapsed_stroke_mm")
@@ -104,6 +104,8 @@ class ActuatedSurface:
     displacement : ndarray, shape (n, 3)
     area : ndarray, shape (n,)
         Tributary area of each node (mm^2).
+    compliance : ndarray, shape (n,)
+        Normal compliance of the node's surface patch (mm/N).
     axis : ndarray, shape (2,)
         ``(x, y)`` of the gripper's axis (where a centred object sits).
     step : float
@@ -113,12 +115,14 @@ class ActuatedSurface:
     points: np.ndarray
     displacement: np.ndarray
     area: np.ndarray
+    compliance: np.ndarray
     axis: np.ndarray
     step: float
 
     def digest_bytes(self) -> bytes:
         return b"".join(np.ascontiguousarray(a, dtype=np.float64).tobytes()
-                        for a in (self.points, self.displacement, self.area, self.axis, np.asarray(self.step)))
+                        for a in (self.points, self.displacement, self.area, self.compliance, self.axis,
+                                  np.asarray(self.step)))
 
 
 def read_surface(run_dir: str | Path) -> ActuatedSurface:
@@ -127,7 +131,7 @@ def read_surface(run_dir: str | Path) -> ActuatedSurface:
     where = f"design {Path(run_dir).name} ({path})"
     if not path.is_file():
         raise SurrogateError(f"{where}: no {SURFACE_FILE}, which a model with response features needs; {_FIX}")
-    keys = ("points_mm", "displacement_mm", "area_mm2", "axis_mm", "step_mm")
+    keys = ("points_mm", "displacement_mm", "area_mm2", "compliance_mm_per_N", "axis_mm", "step_mm")
     try:
         with np.load(path, allow_pickle=False) as data:
             missing = [k for k in keys if k not in data.files]
@@ -139,8 +143,9 @@ def read_surface(run_dir: str | Path) -> ActuatedSurface:
             raise
         raise SurrogateError(f"{where}: not a readable .npz file ({exc}); {_FIX}") from None
     x, u, a = arrays["points_mm"], arrays["displacement_mm"], arrays["area_mm2"]
+    c = arrays["compliance_mm_per_N"]
     ok = (x.ndim == 2 and x.shape[1:] == (3,) and u.shape == x.shape and a.shape == x.shape[:1]
-          and arrays["axis_mm"].shape == (2,) and arrays["step_mm"].size == 1)
+          and c.shape == a.shape and arrays["axis_mm"].shape == (2,) and arrays["step_mm"].size == 1)
     if not ok or not all(np.all(np.isfinite(v)) for v in arrays.values()):
         raise SurrogateError(f"{where}: arrays of the wrong shapes or not finite; {_FIX}")
-    return ActuatedSurface(x, u, a, arrays["axis_mm"], float(arrays["step_mm"]))
+    return ActuatedSurface(x, u, a, c, arrays["axis_mm"], float(arrays["step_mm"]))

@@ -200,7 +200,8 @@ def write_synthetic_responses(run_dirs: Sequence[str | Path], seed: int = 0, spa
         shape = np.clip(1.0 - points[:, 2] / 100.0, 0.0, 1.0)[:, None]
         disp = stroke * shape * np.array([0.0, 0.0, -1.0])
         atomic_save_npz(run / SURFACE_FILE, points_mm=points, displacement_mm=disp,
-                        area_mm2=np.full(points.shape[0], spacing_mm**2), axis_mm=np.array([0.0, 25.0]),
+                        area_mm2=np.full(points.shape[0], spacing_mm**2),
+                        compliance_mm_per_N=rng.uniform(0.01, 10.0, points.shape[0]), axis_mm=np.array([0.0, 25.0]),
                         step_mm=np.array(4.0))
         atomic_write_json(run / RESPONSE_FILE, {
             "version": RESPONSE_VERSION, "vacuum_set_kPa": -74.0, "leak_ratio": float(rng.uniform(0.0, 1e-3)),

@@ -5,7 +5,13 @@ design mirrored to the whole gripper (:class:`loop.lab.mechanics.GripperMechanic
 its Darcy leak ratio and the vacuum left at the gripper, the free response per
 kPa, and the collapsed state (the free response at the gripper's vacuum, its
 chamber stopped by the mounting plate), and the exposed surface of the whole
-gripper, undeformed and in that collapsed state. These are what a simulation of the
+gripper, undeformed and in that collapsed state, with the normal compliance of
+its patches: the surface nodes are merged into at most :data:`PATCHES` clusters
+(as the lab merges contact candidates) and each gets
+:math:`c = n^T Z^s n` (mm/N) at its representative node, :math:`n` the unit
+area normal and :math:`Z^s` the symmetric half model's compliance (three
+solves a patch with the existing factor), a node the value of its nearest
+representative. These are what a simulation of the
 printed gripper says before any object is involved; the grasp itself (contact
 with the object, friction, pull-out, wear, noise) is left to the rig and to the
 surrogate that learns it. :mod:`surrogate.response` documents the file and
@@ -33,7 +39,10 @@ from loop.lab.archive import ArchivedDesign, DesignArchive
 from loop.lab.virtual_config import VirtualLabConfig
 from surrogate.response import RESPONSE_FILE, RESPONSE_VERSION, SURFACE_FILE
 
-__all__ = ["design_response", "ensure_responses", "response_settings"]
+__all__ = ["PATCHES", "design_response", "ensure_responses", "response_settings"]
+
+#: Largest number of surface patches whose compliance is computed.
+PATCHES = 80
 
 #: Lab settings the response depends on.
 _SETTINGS = ("stiffness_scale", "collapse_contact", "max_collapse_nodes", "collapse_stroke_mm", "leak_half_ratio",
@@ -43,7 +52,7 @@ _SETTINGS = ("stiffness_scale", "collapse_contact", "max_collapse_nodes", "colla
 def response_settings(config: VirtualLabConfig, vacuum_set_kPa: float) -> dict:
     """The settings a response was computed with (a file with others is stale)."""
     cfg = asdict(config)
-    return {"vacuum_set_kPa": float(vacuum_set_kPa), **{k: cfg[k] for k in _SETTINGS}}
+    return {"vacuum_set_kPa": float(vacuum_set_kPa), "patches": PATCHES, **{k: cfg[k] for k in _SETTINGS}}
 
 
 def design_response(design: ArchivedDesign, config: VirtualLabConfig | None = None,
@@ -65,9 +74,10 @@ def design_response(design: ArchivedDesign, config: VirtualLabConfig | None = No
     surface : dict of ndarray
         ``points_mm`` ``(n, 3)`` and ``displacement_mm`` ``(n, 3)`` (collapsed state) of the whole
         gripper's exposed surface nodes (the half model and its mirror image), their tributary
-        ``area_mm2`` ``(n,)``, the gripper's ``axis_mm`` ``(x, y)`` and the grid's ``step_mm``.
+        ``area_mm2`` ``(n,)``, their normal ``compliance_mm_per_N`` ``(n,)``, the gripper's ``axis_mm``
+        ``(x, y)`` and the grid's ``step_mm``.
     """
-    from loop.lab.virtual import GraspModel
+    from loop.lab.virtual import GraspModel, _cluster
 
     if not vacuum_set_kPa < 0:
         raise LoopError(f"vacuum_set_kPa must be negative (gauge vacuum), got {vacuum_set_kPa}")
@@ -76,22 +86,33 @@ def design_response(design: ArchivedDesign, config: VirtualLabConfig | None = No
     mech = model.mech
     g = mech.grid
     surface = {"points_mm": np.zeros((0, 3)), "displacement_mm": np.zeros((0, 3)), "area_mm2": np.zeros(0),
-               "axis_mm": np.asarray(model.axis, dtype=float), "step_mm": np.asarray(float(min(g.h)))}
+               "compliance_mm_per_N": np.zeros(0), "axis_mm": np.asarray(model.axis, dtype=float),
+               "step_mm": np.asarray(float(min(g.h)))}
+    patches = 0
     if mech.empty:
         stroke, leak = 0.0, 0.0
     else:
         u = model.u_state.reshape(-1, 3)[model.surf.nodes]
         stroke = float(np.linalg.norm(u, axis=1).max())
         leak = float(mech.leak_ratio)
-        x, a = model.surf.coords, np.linalg.norm(model.surf.area_mm2, axis=1)
+        surf = model.surf
+        x, a = surf.coords, np.linalg.norm(surf.area_mm2, axis=1)
+        rep, _ = _cluster(x, np.zeros(x.shape[0]), surf.area_mm2, PATCHES, float(min(g.h)))
+        zs, _ = mech.half_compliance(surf.nodes[rep], antisymmetric=False)
+        normal = surf.area_mm2[rep] / np.maximum(a[rep], 1e-12)[:, None]
+        blocks = zs.reshape(rep.size, 3, rep.size, 3)[np.arange(rep.size), :, np.arange(rep.size), :]
+        c_rep = np.abs(np.einsum("ia,iab,ib->i", normal, blocks, normal))
+        nearest = np.argmin(((x[:, None, :] - x[rep][None, :, :]) ** 2).sum(axis=2), axis=1)
+        c = c_rep[nearest]
+        patches = int(rep.size)
         if mech.mirrored:
             m = np.array([-1.0, 1.0, 1.0])
-            x, u, a = np.vstack([x, x * m]), np.vstack([u, u * m]), np.concatenate([a, a])
-        surface.update(points_mm=x, displacement_mm=u, area_mm2=a)
+            x, u, a, c = np.vstack([x, x * m]), np.vstack([u, u * m]), np.concatenate([a, a]), np.concatenate([c, c])
+        surface.update(points_mm=x, displacement_mm=u, area_mm2=a, compliance_mm_per_N=c)
     summary = {"version": RESPONSE_VERSION, "vacuum_set_kPa": float(vacuum_set_kPa), "leak_ratio": leak,
             "vacuum_at_gripper_kPa": float(model.vacuum_at_gripper[float(vacuum_set_kPa)]),
             "stroke_per_kPa_mm": float(mech.stroke_per_kPa_mm) if not mech.empty else 0.0,
-            "collapsed_stroke_mm": stroke, "collapse_nodes": int(model.n_collapse),
+            "collapsed_stroke_mm": stroke, "collapse_nodes": int(model.n_collapse), "patches": patches,
             "dropped_elements": int(mech.dropped_elements),
             "settings": response_settings(cfg, vacuum_set_kPa)}
     return summary, surface

@@ -56,6 +56,9 @@ def test_the_response_is_the_grasp_models_mechanics_without_an_object(designs):
     np.testing.assert_allclose(surfaces["points_mm"][n:], surfaces["points_mm"][:n] * [-1.0, 1.0, 1.0])
     np.testing.assert_allclose(surfaces["displacement_mm"][:n], surface)
     assert surfaces["area_mm2"].shape == (2 * n,) and np.all(surfaces["area_mm2"] > 0)
+    c = surfaces["compliance_mm_per_N"]
+    assert c.shape == (2 * n,) and np.all(c > 0) and 1 <= resp["patches"] <= 80
+    assert np.unique(c[:n]).size == resp["patches"]  # a patch's nodes share its representative's value
     leaky, _ = design_response(archive.load("leaky"), vacuum_set_kPa=-74.0)
     assert leaky["leak_ratio"] > 1e3 * resp["leak_ratio"]
     assert abs(leaky["vacuum_at_gripper_kPa"]) < abs(resp["vacuum_at_gripper_kPa"])
@@ -90,13 +93,13 @@ def test_a_missing_surface_makes_the_response_stale(designs):
     assert ensure_responses([designs / "pinch"]) == 1
     with pytest.raises(SurrogateError, match="arrays of the wrong shapes"):
         np.savez(designs / "pinch" / SURFACE_FILE, points_mm=np.zeros((3, 3)), displacement_mm=np.zeros((2, 3)),
-                 area_mm2=np.zeros(3), axis_mm=np.zeros(2), step_mm=np.array(1.0))
+                 area_mm2=np.zeros(3), compliance_mm_per_N=np.zeros(3), axis_mm=np.zeros(2), step_mm=np.array(1.0))
         read_surface(designs / "pinch")
 
 
 @pytest.mark.parametrize("content, named", [(None, "no response.json"), ("{", "not readable JSON"),
                                             ({"version": 99}, "version 99"),
-                                            ({"version": 1, "leak_ratio": "x"}, "leak_ratio")])
+                                            ({"version": 2, "leak_ratio": "x"}, "leak_ratio")])
 def test_a_missing_or_bad_file_names_the_fix(designs, content, named):
     path = designs / "pinch" / RESPONSE_FILE
     if content is not None:

@@ -23,7 +23,7 @@ def _plane(z_mm: float = 10.0, sink_mm: float = 0.0, half_mm: float = 30.0) -> A
     x, y = np.meshgrid(g, g, indexing="ij")
     pts = np.stack([x.ravel(), y.ravel(), np.full(x.size, z_mm)], axis=1)
     disp = np.tile([0.0, 0.0, -sink_mm], (x.size, 1))
-    return ActuatedSurface(pts, disp, np.ones(x.size), np.zeros(2), 1.0)
+    return ActuatedSurface(pts, disp, np.ones(x.size), np.full(x.size, 0.3), np.zeros(2), 1.0)
 
 
 def _write_response(run_dir, k: int) -> None:
@@ -32,7 +32,7 @@ def _write_response(run_dir, k: int) -> None:
         "vacuum_at_gripper_kPa": -74.0 + k, "stroke_per_kPa_mm": 0.1 * (k + 1), "collapsed_stroke_mm": 2.0 + k}))
     face = _plane(sink_mm=0.1 * k)
     np.savez(run_dir / SURFACE_FILE, points_mm=face.points, displacement_mm=face.displacement, area_mm2=face.area,
-             axis_mm=face.axis, step_mm=np.array(face.step))
+             compliance_mm_per_N=face.compliance, axis_mm=face.axis, step_mm=np.array(face.step))
 
 
 @pytest.fixture
@@ -71,9 +71,13 @@ def test_contact_features_of_a_sphere_under_a_flat_face_match_the_closed_form():
     assert f["actuated_min_gap_mm"] == pytest.approx(0.5 - sink, abs=1e-6)
     assert f["interference_mm3"] == pytest.approx(np.maximum(0.0, MARGIN_MM - phi_y).sum(), rel=1e-6)
     assert f["closing_mm3"] == pytest.approx((phi_x - phi_y)[near].sum(), rel=1e-6)
+    # each node a spring of 0.3 mm/N in series with the penalty 5 N/mm^3 x 1 mm^2: f = p / (0.3 + 0.2)
+    assert f["normal_force_N"] == pytest.approx(np.maximum(0.0, MARGIN_MM - phi_y).sum() / 0.5, rel=1e-6)
+    assert f["median_compliance_mm_per_N"] == pytest.approx(0.3)
     # the face is above the sphere: it presses the object out of the gripper, blocks no pull-out, and lets go
     assert f["top_interference_mm3"] == pytest.approx(f["interference_mm3"])
     assert f["pullout25_blocking_mm3"] == 0.0 and f["pullout100_interference_mm3"] == 0.0
+    assert f["blocking_force_N"] == 0.0 and f["pullout50_force_N"] == 0.0
     # a face that rises away from the object touches nothing; an offset beyond the face's reach neither
     away = dict(zip(CONTACT_FEATURES, grasp_contact_features(_plane(sink_mm=-3.0), "sphere", (0, 0, 0, 0)),
                     strict=True))
