@@ -43,9 +43,9 @@ move: the lab's contact solve without its coupling, its mount, friction or
 pull-out.
 
 Every feature enters the models as :math:`\\operatorname{sign}(v) \\log(1 + |v|)`
-(areas and volumes span orders of magnitude). These are geometry of the
-simulated, actuated gripper and the known object; the grasp's contact forces,
-friction and pull-out are what the models learn from the logs.
+(areas, volumes and forces span orders of magnitude). They come from the
+simulated, actuated gripper and the known object; the coupled contact, the
+object's mount, friction and the pull-out are what the models learn from the logs.
 """
 
 from __future__ import annotations
