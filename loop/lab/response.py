@@ -77,7 +77,7 @@ def design_response(design: ArchivedDesign, config: VirtualLabConfig | None = No
         ``area_mm2`` ``(n,)``, their normal ``compliance_mm_per_N`` ``(n,)``, the gripper's ``axis_mm``
         ``(x, y)`` and the grid's ``step_mm``.
     """
-    from loop.lab.virtual import GraspModel, _cluster
+    from loop.lab.virtual import GraspModel, cluster_nodes
 
     if not vacuum_set_kPa < 0:
         raise LoopError(f"vacuum_set_kPa must be negative (gauge vacuum), got {vacuum_set_kPa}")
@@ -97,7 +97,7 @@ def design_response(design: ArchivedDesign, config: VirtualLabConfig | None = No
         leak = float(mech.leak_ratio)
         surf = model.surf
         x, a = surf.coords, np.linalg.norm(surf.area_mm2, axis=1)
-        rep, _ = _cluster(x, np.zeros(x.shape[0]), surf.area_mm2, PATCHES, float(min(g.h)))
+        rep, _ = cluster_nodes(x, np.zeros(x.shape[0]), surf.area_mm2, PATCHES, float(min(g.h)))
         zs, _ = mech.half_compliance(surf.nodes[rep], antisymmetric=False)
         normal = surf.area_mm2[rep] / np.maximum(a[rep], 1e-12)[:, None]
         blocks = zs.reshape(rep.size, 3, rep.size, 3)[np.arange(rep.size), :, np.arange(rep.size), :]

@@ -78,7 +78,7 @@ from loop.lab.objects import GraspObject, approach_height, make_object, pose_tra
 from loop.lab.schema import format_timestamp, rows_to_table
 from loop.lab.virtual_config import VirtualLabConfig
 
-__all__ = ["DesignReport", "GraspModel", "emulate", "stable_rng"]
+__all__ = ["DesignReport", "GraspModel", "cluster_nodes", "emulate", "stable_rng"]
 
 
 def stable_rng(seed: int, *key: Any) -> np.random.Generator:
@@ -107,7 +107,7 @@ class DesignReport:
     timings_s: dict[str, float] = field(default_factory=dict)
 
 
-def _cluster(coords: np.ndarray, score: np.ndarray, area: np.ndarray, cap: int, h: float
+def cluster_nodes(coords: np.ndarray, score: np.ndarray, area: np.ndarray, cap: int, h: float
              ) -> tuple[np.ndarray, np.ndarray]:
     """Representatives (lowest score per cell) and summed area vectors of a grid clustering with <= ``cap`` cells."""
     if coords.shape[0] <= cap:
@@ -207,7 +207,7 @@ class GraspModel:
         pick = np.nonzero((rise > gap - cfg.contact_margin_mm) & (gap > 0))[0]
         if not pick.size:
             return
-        rep, area = _cluster(surf.coords[pick], (gap - rise)[pick], surf.area_mm2[pick], cfg.max_collapse_nodes,
+        rep, area = cluster_nodes(surf.coords[pick], (gap - rise)[pick], surf.area_mm2[pick], cfg.max_collapse_nodes,
                              min(mech.grid.h))
         chosen = pick[rep]
         self.collapse_half, self.collapse_area = surf.nodes[chosen], area
@@ -243,7 +243,7 @@ class GraspModel:
                         for Y in (X, X + u):
                             closest = np.minimum(closest, obj.signed_distance(Y, centre - delta * lift, Q)[0])
         pick = np.nonzero(closest < cfg.contact_margin_mm)[0]
-        rep, area = _cluster(surf.coords[pick], closest[pick], surf.area_mm2[pick], cfg.max_contact_nodes,
+        rep, area = cluster_nodes(surf.coords[pick], closest[pick], surf.area_mm2[pick], cfg.max_contact_nodes,
                              min(mech.grid.h))
         object_half = surf.nodes[pick[rep]]
         self.n_candidates = int(object_half.size)
