@@ -35,12 +35,15 @@ import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fem.io import read_npz_array
-from fem.scene import Scene, scene_from_dict
 from loop.errors import LoopError
+
+if TYPE_CHECKING:  # the scene (scipy) loads with the first run folder, not with the command line
+    from fem.scene import Scene
 
 __all__ = ["FORMATS", "ExportReport", "MaterialExport", "RunDesign", "export_run", "load_run"]
 
@@ -82,6 +85,8 @@ def load_run(run_dir: str | os.PathLike[str]) -> RunDesign:
         raise LoopError(f"{cfg_path} is not valid JSON ({exc}); rerun the optimisation") from None
     if not isinstance(config, dict) or not isinstance(config.get("scene"), dict):
         raise LoopError(f"{cfg_path} has no 'scene' table; it was not written by gripforge")
+    from fem.scene import scene_from_dict
+
     scene = scene_from_dict(config["scene"])
     r = read_npz_array(npz_path, "r", "design file")
     expected = (scene.n_materials, *scene.grid.shape)

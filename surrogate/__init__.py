@@ -32,7 +32,7 @@ _EXPORTS = {
     "DeepEnsemble": "surrogate.models",
     "cross_val_predict": "surrogate.evaluation", "summarize": "surrogate.metrics",
     "Registry": "surrogate.registry",
-    "retrain": "surrogate.workflow", "evaluate": "surrogate.workflow", "predict_designs": "surrogate.workflow",
+    "retrain": "surrogate.workflow", "evaluate": "surrogate.workflow", "predict_designs": "surrogate.predict",
 }
 __all__ = sorted(_EXPORTS)
 

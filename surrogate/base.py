@@ -22,15 +22,10 @@ from sklearn.base import BaseEstimator
 
 from surrogate.errors import SurrogateError
 from surrogate.features import FeatureSpec
+from surrogate.names import MODEL_KINDS
 
 __all__ = ["MODEL_KINDS", "SurrogateModel", "make_model", "model_class", "param_names"]
 
-#: Kind name -> "module:Class"; the registry rebuilds only these.
-MODEL_KINDS: dict[str, str] = {
-    "paper_linear": "surrogate.baselines:PaperLinear",
-    "gradient_boosting": "surrogate.baselines:GradientBoostingSurrogate",
-    "deep_ensemble": "surrogate.models:DeepEnsemble",
-}
 
 
 def model_class(kind: str) -> type[SurrogateModel]:

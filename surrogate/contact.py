@@ -50,7 +50,7 @@ object's mount, friction and the pull-out are what the models learn from the log
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -59,8 +59,8 @@ from fem.geometry.grasp_objects import approach_height, make_object, pose_transf
 from surrogate.errors import SurrogateError
 from surrogate.response import ActuatedSurface
 
-__all__ = ["CLEARANCE_MM", "CONTACT_FEATURES", "CONTACT_STIFFNESS", "MARGIN_MM", "TRAVEL_FRACTION", "contact_features",
-           "grasp_contact_features"]
+__all__ = ["CLEARANCE_MM", "CONTACT_FEATURES", "CONTACT_STIFFNESS", "FACING_TOL", "MARGIN_MM", "TRAVEL_FRACTION",
+           "contact_features", "grasp_contact_features", "grasp_key", "transformed_contact_features"]
 
 #: Gap left when the object is raised into the undeformed gripper (the lab's default).
 CLEARANCE_MM = 0.5
@@ -72,6 +72,8 @@ TRAVEL_FRACTION = 0.75
 CONTACT_STIFFNESS = 5.0
 #: Coin thickness (the paper gives only its radius; the lab's default).
 COIN_THICKNESS_MM = 3.0
+#: :math:`|n \\cdot d|` below which a normal counts as across the lift (a side face: neither blocking nor pressing out).
+FACING_TOL = 1e-9
 _PULLOUT = (25, 50, 100)
 #: Names of the features, in order.
 CONTACT_FEATURES: tuple[str, ...] = (
@@ -82,9 +84,19 @@ CONTACT_FEATURES: tuple[str, ...] = (
     *(f"pullout{f}_{what}" for f in _PULLOUT[:2] for what in ("force_N", "blocking_force_N")))
 
 
-def _reachable(points: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
-    """Indices of ``points`` closer than ``radius`` to ``centre``."""
-    return np.nonzero(np.sum((points - centre) ** 2, axis=1) < radius**2)[0]
+def _within(points: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
+    """Mask of ``points`` closer than ``radius`` to ``centre``."""
+    d = points - centre
+    return np.einsum("ij,ij->i", d, d) < radius**2
+
+
+def _near_segment(points: np.ndarray, start: np.ndarray, direction: np.ndarray, length: float, radius: float
+                  ) -> np.ndarray:
+    """Indices of ``points`` closer than ``radius`` to the segment from ``start`` along unit ``direction``."""
+    d = points - start
+    t = np.clip(d @ direction, 0.0, length)
+    gap = d - t[:, None] * direction[None, :]
+    return np.nonzero(np.einsum("ij,ij->i", gap, gap) < radius**2)[0]
 
 
 def _min_distance(obj, points: np.ndarray, centre: np.ndarray, rotation: np.ndarray, chunk: int = 256) -> float:
@@ -105,7 +117,11 @@ def grasp_contact_features(surface: ActuatedSurface, object_name: str, pose: tup
     """Raw contact features (:data:`CONTACT_FEATURES`, before the log transform) of one grasp.
 
     Only nodes that the object's bounding sphere (:math:`\\phi \\ge |y - c| - r_b`) can bring within the margin
-    are evaluated; the others add nothing to any sum, so the features are those of every node.
+    are evaluated: those near the placed object for the undeformed surface, and for the actuated one those near
+    the segment its centre sweeps in the pull-out (every placement's candidates at once). The others add nothing
+    to any sum, so the features are those of every node. All placements are evaluated in one call of the
+    signed distance, a pulled-out placement :math:`c - s d` as the placed object at the shifted points
+    :math:`y + s d`.
     """
     try:
         obj = make_object(object_name, COIN_THICKNESS_MM)
@@ -114,42 +130,50 @@ def grasp_contact_features(surface: ActuatedSurface, object_name: str, pose: tup
     x, a = surface.points, surface.area
     if x.shape[0] == 0:
         return np.zeros(len(CONTACT_FEATURES))
-    y = x + surface.displacement
+    y = surface.actuated_points
     step = 0.5 * surface.step
     h0 = approach_height(obj, x, surface.axis, np.eye(3), np.array([0.0, 0.0, 1.0]), CLEARANCE_MM, step)
     offset, rotation, lift = pose_transform(*pose)
     xy = surface.axis + offset[:2]
-    h = approach_height(obj, x, xy, rotation, lift, CLEARANCE_MM, step, cap=h0)
+    # at the centre pose the capped search stops at once, at h0
+    h = h0 if tuple(pose) == (0.0, 0.0, 0.0, 0.0) else approach_height(obj, x, xy, rotation, lift, CLEARANCE_MM,
+                                                                        step, cap=h0)
     centre = np.array([xy[0], xy[1], h])
     reach = obj.bounding_radius_mm + MARGIN_MM
-    near = _reachable(x, centre, reach)  # a superset of the nodes with phi(x) < m
-    phi_x, _ = obj.signed_distance(x[near], centre, rotation)
+    travel = TRAVEL_FRACTION * max(obj.height_mm, 1.0)
+    near = np.nonzero(_within(x, centre, reach))[0]  # a superset of the nodes with phi(x) < m
+    candidates = _near_segment(y, centre, -lift, travel, reach)
+    shifts = (0.0, *(f / 100.0 * travel for f in _PULLOUT))
+    placed = [candidates[_within(y[candidates], centre - s * lift, reach)] for s in shifts]
+    phi, normal = obj.signed_distance(np.concatenate([x[near], y[near], *(y[i] + s * lift for i, s in
+                                                                            zip(placed, shifts, strict=True))]),
+                                      centre, rotation)
+    bounds = np.cumsum([near.size, near.size, *(i.size for i in placed)])[:-1]
+    phi_x, phi_y_near, *phis = np.split(phi, bounds)
+    normals = np.split(normal, bounds)[2:]
     keep = phi_x < MARGIN_MM
-    near, phi_x = near[keep], phi_x[keep]
-    phi_y_near, _ = obj.signed_distance(y[near], centre, rotation)
-    touch = _reachable(y, centre, reach)  # a superset of the nodes with phi(y) < m
-    phi_y, n_y = obj.signed_distance(y[touch], centre, rotation)
+    near, phi_x, phi_y_near = near[keep], phi_x[keep], phi_y_near[keep]
+    touch, phi_y, n_y = placed[0], phis[0], normals[0]
+    # nodes beyond the reach have phi >= m, so a touching node's phi below m is the minimum over all
+    min_gap = float(phi_y.min()) if phi_y.size and phi_y.min() < MARGIN_MM else _min_distance(obj, y, centre,
+                                                                                                 rotation)
     pen = np.maximum(0.0, MARGIN_MM - phi_y)
     at = a[touch]
     along = n_y @ lift
     lateral = np.abs(n_y - along[:, None] * lift[None, :]).sum(axis=1)
-    out = [h0 - h, near.size, a[near].sum(), _min_distance(obj, y, centre, rotation), (at * pen).sum(),
-           (at * pen * lateral).sum(), (at * pen * (along > 0)).sum(), ((phi_x - phi_y_near) * a[near]).sum(),
+    out = [h0 - h, near.size, a[near].sum(), min_gap, (at * pen).sum(),
+           (at * pen * lateral).sum(), (at * pen * (along > FACING_TOL)).sum(), ((phi_x - phi_y_near) * a[near]).sum(),
            at[phi_y < MARGIN_MM].sum()]
-    travel = TRAVEL_FRACTION * max(obj.height_mm, 1.0)
     springs = []
-    for f in _PULLOUT:
-        pulled = centre - f / 100.0 * travel * lift
-        idx = _reachable(y, pulled, reach)
-        phi_d, n_d = obj.signed_distance(y[idx], pulled, rotation)
+    for idx, phi_d, n_d in zip(placed[1:], phis[1:], normals[1:], strict=True):
         pen_d = np.maximum(0.0, MARGIN_MM - phi_d)
-        blocking = (n_d @ lift) < 0
+        blocking = (n_d @ lift) < -FACING_TOL
         out += [(a[idx] * pen_d).sum(), (a[idx] * pen_d * blocking).sum(), (pen_d > 0).sum()]
         force = pen_d / _series(surface, idx)
         springs += [force.sum(), force[blocking].sum()]
     force = pen / _series(surface, touch)
-    out += [force.sum(), force[along < 0].sum(), (force * np.sqrt(np.maximum(0.0, 1.0 - along**2))).sum(),
-            float(np.median(surface.compliance)), *springs[:4]]
+    out += [force.sum(), force[along < -FACING_TOL].sum(), (force * np.sqrt(np.maximum(0.0, 1.0 - along**2))).sum(),
+            surface.median_compliance, *springs[:4]]
     return np.asarray(out, dtype=np.float64)
 
 
@@ -158,7 +182,19 @@ def _series(surface: ActuatedSurface, idx: np.ndarray) -> np.ndarray:
     return surface.compliance[idx] + 1.0 / (CONTACT_STIFFNESS * np.maximum(surface.area[idx], 1e-12))
 
 
-def contact_features(columns: Mapping[str, np.ndarray], surfaces: Mapping[str, ActuatedSurface]) -> np.ndarray:
+def grasp_key(design_id: str, object_name: str, pose: Sequence[float]) -> tuple:
+    """The key of a grasp in :func:`contact_features`'s ``known`` mapping: ``(design, object, *pose)``."""
+    return (str(design_id), str(object_name), *(float(v) for v in pose))
+
+
+def transformed_contact_features(surface: ActuatedSurface, object_name: str, pose: Sequence[float]) -> np.ndarray:
+    """:func:`grasp_contact_features` as the models see them, :math:`\\operatorname{sign}(v) \\log(1 + |v|)`."""
+    raw = grasp_contact_features(surface, object_name, tuple(float(v) for v in pose))
+    return np.sign(raw) * np.log1p(np.abs(raw))
+
+
+def contact_features(columns: Mapping[str, np.ndarray], surfaces: Mapping[str, ActuatedSurface],
+                     known: Mapping[tuple, np.ndarray] | None = None) -> np.ndarray:
     """Transformed contact features ``(n, len(CONTACT_FEATURES))`` of grasp rows (one computation per distinct grasp).
 
     Parameters
@@ -166,12 +202,14 @@ def contact_features(columns: Mapping[str, np.ndarray], surfaces: Mapping[str, A
     columns : mapping
         Row columns ``design_id``, ``object``, ``dx_mm``, ``dy_mm``, ``tx_deg``, ``ty_deg``.
     surfaces : mapping of str to ActuatedSurface
-        Per design id.
+        Per design id (only those of grasps not in ``known`` are needed).
+    known : mapping, optional
+        Features already computed (:func:`transformed_contact_features`), by :func:`grasp_key`.
     """
     keys = list(zip(np.asarray(columns["design_id"]).tolist(), np.asarray(columns["object"]).tolist(),
                     *(np.asarray(columns[c], dtype=np.float64).tolist() for c in ("dx_mm", "dy_mm", "tx_deg",
                                                                                    "ty_deg")), strict=True))
-    cache: dict[tuple, np.ndarray] = {}
+    cache: dict[tuple, np.ndarray] = dict(known or {})
     out = np.empty((len(keys), len(CONTACT_FEATURES)))
     for i, key in enumerate(keys):
         if key not in cache:
@@ -179,7 +217,6 @@ def contact_features(columns: Mapping[str, np.ndarray], surfaces: Mapping[str, A
             if design not in surfaces:
                 raise SurrogateError(f"design {design} was read without its actuated surface; read it with "
                                      "response=True")
-            raw = grasp_contact_features(surfaces[design], obj, tuple(pose))
-            cache[key] = np.sign(raw) * np.log1p(np.abs(raw))
+            cache[key] = transformed_contact_features(surfaces[design], obj, pose)
         out[i] = cache[key]
     return out

@@ -16,20 +16,24 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from surrogate.archive import DesignRecord, read_designs
-from surrogate.contact import contact_features
+from surrogate.archive import DesignRecord, read_design, read_designs
+from surrogate.contact import contact_features, grasp_key, transformed_contact_features
 from surrogate.errors import SurrogateError
 from surrogate.features import POSE_COLUMNS, FeatureSpec, scene_features
 from surrogate.resample import CANONICAL_SHAPE
 from surrogate.response import RESPONSE_SCALARS
 from surrogate.schema import LOG_COLUMNS, OBJECTS, read_log_store
 
-__all__ = ["ROW_COLUMNS", "GraspDataset", "assemble", "build_dataset", "query_dataset"]
+__all__ = ["CENTRE_POSE", "ROW_COLUMNS", "GraspDataset", "assemble", "build_dataset", "query_dataset",
+           "read_query_design"]
+
+#: ``(dx_mm, dy_mm, tx_deg, ty_deg)`` of the centre pose, where predictions are made.
+CENTRE_POSE: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
 #: Row columns a dataset keeps: the log schema plus the campaign round and the source file digest.
 ROW_COLUMNS: tuple[str, ...] = (*LOG_COLUMNS, "round", "source")
@@ -173,7 +177,7 @@ def _infer_spec(records: Mapping[str, DesignRecord]) -> FeatureSpec:
 
 
 def assemble(rows: Mapping[str, np.ndarray], records: Mapping[str, DesignRecord], spec: FeatureSpec | None = None,
-             log_files: Sequence[dict] = ()) -> GraspDataset:
+             log_files: Sequence[dict] = (), contact: Mapping[tuple, np.ndarray] | None = None) -> GraspDataset:
     """Join grasp rows with design records.
 
     Parameters
@@ -187,6 +191,9 @@ def assemble(rows: Mapping[str, np.ndarray], records: Mapping[str, DesignRecord]
         first appearance), their resolution and channel mode, all objects.
     log_files : sequence of dict, optional
         The log files the rows came from.
+    contact : mapping, optional
+        Contact features already computed, by :func:`surrogate.contact.grasp_key` (the records of those
+        grasps' designs need no surface).
     """
     missing_cols = [c for c in ROW_COLUMNS if c not in rows]
     if missing_cols:
@@ -211,7 +218,7 @@ def assemble(rows: Mapping[str, np.ndarray], records: Mapping[str, DesignRecord]
     scene = scene_features(cols, spec)
     if spec.response:
         surfaces = {i: records[i].surface for i in ids if records[i].surface is not None}
-        scene = np.concatenate([scene, contact_features(cols, surfaces)], axis=1)
+        scene = np.concatenate([scene, contact_features(cols, surfaces, contact)], axis=1)
     y = np.asarray(cols["force_N"], dtype=np.float64)
     return GraspDataset(spec, ids, digests, scalars, voxels, design_index, scene, y, cols,
                         _fingerprint(spec, cols, ids, digests), tuple(log_files))
@@ -254,8 +261,8 @@ def build_dataset(log_dirs: Sequence[str | Path], designs_dir: str | Path, spec:
 
 
 def query_dataset(records: Sequence[DesignRecord], spec: FeatureSpec, objects: Sequence[str] = OBJECTS, *,
-                  cycle: int = 0, vacuum_kPa: float = -60.0, pose: Sequence[float] = (0.0, 0.0, 0.0, 0.0)
-                  ) -> GraspDataset:
+                  cycle: int = 0, vacuum_kPa: float = -60.0, pose: Sequence[float] = CENTRE_POSE,
+                  contact: Mapping[tuple, np.ndarray] | None = None) -> GraspDataset:
     """Rows to predict: every design with every object at one pose (default the centre), no force.
 
     Parameters
@@ -272,6 +279,8 @@ def query_dataset(records: Sequence[DesignRecord], spec: FeatureSpec, objects: S
         Gauge vacuum (negative).
     pose : sequence of float
         ``(dx_mm, dy_mm, tx_deg, ty_deg)``.
+    contact : mapping, optional
+        Contact features already computed (:func:`read_query_design`), as :func:`assemble` takes them.
     """
     if not records:
         raise SurrogateError("no designs to predict; give at least one run folder")
@@ -295,4 +304,20 @@ def query_dataset(records: Sequence[DesignRecord], spec: FeatureSpec, objects: S
         rows[c] = np.full(n, float(v))
     for c in ("failure_mode", "rig_id", "timestamp", "plan_id", "round", "source"):
         rows[c] = np.full(n, "query" if c in ("rig_id", "plan_id", "round") else "", dtype="<U8")
-    return assemble(rows, {r.design_id: r for r in records}, spec)
+    return assemble(rows, {r.design_id: r for r in records}, spec, contact=contact)
+
+
+def read_query_design(run_dir: str | Path, spec: FeatureSpec, objects: Sequence[str] = OBJECTS,
+                      pose: Sequence[float] = CENTRE_POSE) -> tuple[DesignRecord, dict[tuple, np.ndarray]]:
+    """Read a run folder for :func:`query_dataset` and compute its grasps' contact features at once.
+
+    Returns the record, without its actuated surface (which only the contact features need), and the
+    features by :func:`surrogate.contact.grasp_key` (empty when ``spec`` has no response features). What
+    one design needs, in a form cheap to send back from a worker process (:mod:`surrogate.parallel`).
+    """
+    record = read_design(run_dir, spec.resolution, spec.channels, spec.response)
+    if record.surface is None:
+        return record, {}
+    features = {grasp_key(record.design_id, o, pose): transformed_contact_features(record.surface, o, pose)
+                for o in objects}
+    return replace(record, surface=None), features

@@ -43,9 +43,9 @@ import numpy as np
 
 from surrogate.contact import CONTACT_FEATURES
 from surrogate.errors import SurrogateError
+from surrogate.names import OBJECTS
 from surrogate.resample import CANONICAL_SHAPE
 from surrogate.response import RESPONSE_SCALARS
-from surrogate.schema import OBJECTS
 
 __all__ = ["CHANNEL_MODES", "DESIGN_SCALARS", "POSE_COLUMNS", "FeatureSpec", "cascade_occupancy",
            "scene_features"]

@@ -18,9 +18,9 @@ the share of :math:`y_i` inside it; a calibrated model covers :math:`q`.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from statistics import NormalDist
 
 import numpy as np
-from scipy.stats import norm
 
 from surrogate.errors import SurrogateError
 
@@ -69,7 +69,7 @@ def coverage(y: np.ndarray, mean: np.ndarray, std: np.ndarray, level: float) -> 
         raise SurrogateError(f"interval level must lie in (0, 1), got {level}")
     y, mean, std = (np.asarray(a, float) for a in (y, mean, std))
     _check(y, mean, std)
-    z = float(norm.ppf(0.5 + level / 2))
+    z = NormalDist().inv_cdf(0.5 + level / 2)
     return float(np.mean(np.abs(y - mean) <= z * std))
 
 

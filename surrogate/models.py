@@ -162,11 +162,18 @@ def hurdle_loss(logit: torch.Tensor, mean: torch.Tensor, var: torch.Tensor, z: t
 
 
 @contextlib.contextmanager
-def _torch_session(num_threads: int, seed: int | None = None) -> Iterator[None]:
-    """Fixed threads, deterministic algorithms and a forked, seeded RNG; the caller's settings come back after."""
-    threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+def _torch_session(num_threads: int, seed: int | None = None, deterministic: bool = True) -> Iterator[None]:
+    """Fixed threads, deterministic algorithms (unless told not to) and a forked, seeded RNG; the caller's settings
+    come back after.
+
+    Inference leaves the switch alone (``deterministic=False``): its CPU kernels (convolution, linear, pooling
+    forward) are deterministic anyway, and the first switch imports ``torch._inductor`` (about 1.6 s), a
+    quarter of the time to predict 1,000 designs.
+    """
+    threads, was_deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
     torch.set_num_threads(int(num_threads))
-    torch.use_deterministic_algorithms(True)
+    if deterministic:
+        torch.use_deterministic_algorithms(True)
     try:
         with torch.random.fork_rng(devices=[]):
             if seed is not None:
@@ -174,7 +181,8 @@ def _torch_session(num_threads: int, seed: int | None = None) -> Iterator[None]:
             yield
     finally:
         torch.set_num_threads(threads)
-        torch.use_deterministic_algorithms(deterministic)
+        if deterministic:
+            torch.use_deterministic_algorithms(was_deterministic)
 
 
 class DeepEnsemble(SurrogateModel):
@@ -400,7 +408,7 @@ class DeepEnsemble(SurrogateModel):
         net.eval()
         means = np.empty((len(self.members_), len(dataset)), dtype=np.float64)
         variances = np.empty_like(means)
-        with _torch_session(self.num_threads), torch.no_grad():
+        with _torch_session(self.num_threads, deterministic=False), torch.no_grad():
             for k, state in enumerate(self.members_):
                 net.load_state_dict(state)
                 code = torch.cat([net.encode(torch.from_numpy(vox[s:s + chunk])) for s in range(0, len(vox), chunk)])

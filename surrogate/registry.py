@@ -55,15 +55,18 @@ import zipfile
 from collections.abc import Mapping
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from fem.io import atomic_save_npz, atomic_write_bytes, atomic_write_json
-from surrogate.base import SurrogateModel, model_class
 from surrogate.errors import SurrogateError
 from surrogate.features import FeatureSpec
 from surrogate.metrics import finite_or_none
+from surrogate.names import METRICS
+
+if TYPE_CHECKING:  # the model classes (scikit-learn, torch) load with the first model saved or loaded
+    from surrogate.base import SurrogateModel
 
 __all__ = ["CARD", "FORMAT", "METRICS", "Registry", "code_version", "is_better"]
 
@@ -73,9 +76,6 @@ STATE_FILES = {"torch": "weights.pt", "npz": "arrays.npz"}
 POINTER = "current.json"
 LOGS = "logs.json"
 _VERSION = re.compile(r"v([1-9][0-9]*)")
-#: Promotion metrics: card key and whether lower is better.
-METRICS: dict[str, tuple[str, bool]] = {"rmse": ("rmse_N", True), "mae": ("mae_N", True), "nll": ("nll", True),
-                                         "r2": ("r2", False)}
 
 
 def _sha256(path: Path) -> str:
@@ -224,6 +224,8 @@ class Registry:
         version : str, optional
             Ask for a specific name; refused when it exists (versions are never overwritten).
         """
+        from surrogate.base import SurrogateModel
+
         if not isinstance(model, SurrogateModel) or not model.kind:
             raise SurrogateError(f"the registry stores surrogate models, got {type(model).__name__}")
         extras, arrays = model.export_state()
@@ -284,6 +286,8 @@ class Registry:
 
     def recipe(self, version: str) -> SurrogateModel:
         """A new, unfitted model with the kind and parameters of ``version`` (to refit it on other data)."""
+        from surrogate.base import model_class
+
         card = self.card(version)
         cls = model_class(str(card.get("kind")))
         return cls(**_restore_params(cls, card.get("params") or {}))
@@ -303,6 +307,8 @@ class Registry:
             version = self.current()
             if version is None:
                 raise SurrogateError(f"registry {self.root}: no current model; retrain, or give --version")
+        from surrogate.base import model_class
+
         card = self.card(version)
         folder = self.root / version
         cls = model_class(str(card.get("kind")))

@@ -32,6 +32,7 @@ object of each grasp.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import zipfile
@@ -118,6 +119,16 @@ class ActuatedSurface:
     compliance: np.ndarray
     axis: np.ndarray
     step: float
+
+    @functools.cached_property
+    def actuated_points(self) -> np.ndarray:
+        """:math:`y_i = x_i + u_i`, the collapsed surface (computed once)."""
+        return self.points + self.displacement
+
+    @functools.cached_property
+    def median_compliance(self) -> float:
+        """The median patch compliance of the surface (mm/N; computed once)."""
+        return float(np.median(self.compliance)) if self.compliance.size else 0.0
 
     def digest_bytes(self) -> bytes:
         return b"".join(np.ascontiguousarray(a, dtype=np.float64).tobytes()

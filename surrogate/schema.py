@@ -41,6 +41,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from surrogate.errors import SurrogateError
+from surrogate.names import OBJECTS  # the rig's 18.5 mm sphere, 18.5 mm cube, 28.65 mm coin
 
 __all__ = ["LOG_COLUMNS", "OBJECTS", "ROUND_SEPARATORS", "LogRows", "campaign_round", "read_log_store",
            "rows_from_table"]
@@ -51,8 +52,6 @@ LOG_COLUMNS: dict[str, str] = {
     "ty_deg": "float", "repeat": "int", "cycle": "int", "vacuum_kPa": "float", "force_N": "float",
     "failed": "bool", "failure_mode": "str", "rig_id": "str", "timestamp": "str", "plan_id": "str",
 }
-#: The test objects of the paper's rig (18.5 mm sphere, 18.5 mm cube, 28.65 mm coin).
-OBJECTS: tuple[str, ...] = ("sphere", "cube", "coin")
 #: Characters that end the campaign-round prefix of a ``plan_id``.
 ROUND_SEPARATORS = "/:-"
 #: Columns that may hold nulls (read as the empty string).

@@ -27,23 +27,20 @@ from typing import Any
 import numpy as np
 from sklearn.base import clone
 
-from surrogate.archive import read_design
 from surrogate.base import make_model, model_class, param_names
 from surrogate.baselines import PaperLinear
-from surrogate.dataset import build_dataset, query_dataset
+from surrogate.dataset import build_dataset
 from surrogate.errors import SurrogateError
 from surrogate.evaluation import cross_val_predict
 from surrogate.features import FeatureSpec
 from surrogate.metrics import finite_or_none, summarize
+from surrogate.names import DEFAULT_KIND, SPLITS
+from surrogate.predict import predict_designs  # re-exported: the three commands in one place
 from surrogate.registry import Registry, is_better
 from surrogate.report import write_report
-from surrogate.schema import OBJECTS
 from surrogate.splits import design_folds, round_splits
 
 __all__ = ["DEFAULT_KIND", "evaluate", "predict_designs", "retrain"]
-
-DEFAULT_KIND = "deep_ensemble"
-SPLITS = ("design", "round")
 
 
 def _merge_logs(known: Sequence[str], new: Sequence[str | Path]) -> list[str]:
@@ -232,29 +229,3 @@ def evaluate(registry_root: str | Path, log_dirs: Sequence[str | Path] = (), des
     write_report(folder, report, dataset.y[rows], mean[rows], std[rows], dataset.objects[rows])
     return finite_or_none({"version": version, "report": str(folder),
                            "metrics": {e["name"]: e["metrics"] for e in entries}, "dataset": dataset.summary()})
-
-
-def predict_designs(run_dirs: Sequence[str | Path], registry_root: str | Path, version: str | None = None,
-                    objects: Sequence[str] = OBJECTS, cycle: int = 0, vacuum_kPa: float | None = None) -> dict:
-    """Mean and std of the retention force of each design and object at the centre pose.
-
-    ``vacuum_kPa`` defaults to the median vacuum of the model's training grasps.
-    """
-    registry = Registry(registry_root)
-    model, card = registry.load(version)
-    spec = model.spec_
-    bad = [o for o in objects if o not in spec.objects]
-    if bad or not objects:
-        raise SurrogateError(f"objects {bad or list(objects)}: choose among {list(spec.objects)}")
-    if vacuum_kPa is None:
-        vacuum_kPa = float((card.get("data") or {}).get("vacuum_kPa_median") or -60.0)
-    records = [read_design(p, spec.resolution, spec.channels, spec.response) for p in run_dirs]
-    dataset = query_dataset(records, spec, objects, cycle=cycle, vacuum_kPa=vacuum_kPa)
-    mean, std = model.predict(dataset)
-    where = {(d, o): i for i, (d, o) in enumerate(zip(dataset.groups.tolist(), dataset.objects.tolist(),
-                                                          strict=True))}
-    rows = [{"design_id": r.design_id, "run_dir": str(p), "object": o, "mean_N": float(mean[where[r.design_id, o]]),
-             "std_N": float(std[where[r.design_id, o]])}
-            for r, p in zip(records, run_dirs, strict=True) for o in objects]
-    return {"version": card["version"], "kind": card["kind"], "cycle": cycle, "vacuum_kPa": vacuum_kPa,
-            "pose": {"dx_mm": 0.0, "dy_mm": 0.0, "tx_deg": 0.0, "ty_deg": 0.0}, "predictions": rows}

@@ -9,11 +9,15 @@ folders (:func:`surrogate.synthetic.write_synthetic_archive`, with
 each, as many as a 4 mm design's) for two default deep ensembles fitted on the
 same 100 designs' synthetic grasps (5 epochs: prediction does not depend on
 how long they trained), one without and one with the features, 3 objects at
-the centre pose. The synthetic surface is a closed box, on which the approach
-search is longer than on most real designs; ``--designs DIR`` also times the
-response model on the real run folders there that have a response (as many as
-there are, not 1,000). Prints one JSON object (also written to ``--out``).
-Target (issue 6): 1,000 designs <= 10 s. Usage::
+the centre pose, read by one process and by every CPU
+(:mod:`surrogate.parallel`). The synthetic surface is a closed box, on which
+the approach search is longer than on most real designs. ``--designs DIR``
+also times the response model on 1,000 real run folders: links to those in
+DIR that have a response, cycling through them under new names (the 520 of
+the dataset each twice), in this process and as the command a user runs
+(``gripforge surrogate predict --json``, a fresh process, so the imports of
+torch and scikit-learn count). Prints one JSON object (also written to
+``--out``). Target (issue 6): 1,000 designs <= 10 s. Usage::
 
     python experiments/surrogate/bench_response.py [--out experiments/surrogate/bench_response.json]
                                                    [--designs runs/surrogate-dataset-520/designs]
@@ -25,6 +29,8 @@ import argparse
 import json
 import os
 import platform
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -32,9 +38,32 @@ from pathlib import Path
 from surrogate.archive import read_designs
 from surrogate.dataset import build_dataset
 from surrogate.models import DeepEnsemble
+from surrogate.parallel import available_workers
 from surrogate.registry import Registry, code_version
+from surrogate.response import RESPONSE_FILE, SURFACE_FILE
 from surrogate.synthetic import write_synthetic_archive, write_synthetic_logs, write_synthetic_responses
 from surrogate.workflow import predict_designs
+
+
+def _time(func, *args, **kwargs):
+    """``(seconds, func(*args, **kwargs))``."""
+    t = time.perf_counter()
+    out = func(*args, **kwargs)
+    return round(time.perf_counter() - t, 3), out
+
+
+def _aliases(designs: Path, n: int, root: Path) -> list[Path]:
+    """``n`` run folders under ``root``: links to the real ones with a response, cycling, each under a new name."""
+    found = sorted(p for p in designs.iterdir() if (p / RESPONSE_FILE).is_file() and (p / SURFACE_FILE).is_file())
+    if not found:
+        raise SystemExit(f"--designs {designs}: no run folder with a response; run `gripforge lab respond` first")
+    root.mkdir()
+    links = []
+    for k in range(n):
+        link = root / f"{found[k % len(found)].name}-{k // len(found)}"
+        link.symlink_to(found[k % len(found)].resolve(), target_is_directory=True)
+        links.append(link)
+    return links
 
 
 def main() -> None:
@@ -43,7 +72,7 @@ def main() -> None:
     ap.add_argument("--predict-designs", type=int, default=1000, dest="n_predict")
     ap.add_argument("--designs", help="also time the response model on these real run folders")
     args = ap.parse_args()
-    timings = {}
+    synthetic, real = {}, None
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         ids = write_synthetic_archive(root / "designs", args.n_predict, seed=1)
@@ -57,27 +86,27 @@ def main() -> None:
             model = DeepEnsemble(max_epochs=5).fit(ds)
             reg = Registry(root / f"reg-{response}", create=True)
             reg.promote(reg.save(model, ds))
-            t = time.perf_counter()
-            out = predict_designs(runs, reg.root)
-            timings["with" if response else "without"] = {"seconds": round(time.perf_counter() - t, 3),
-                                                           "predictions": len(out["predictions"])}
-        real = None
+            name = "with" if response else "without"
+            for workers in (1, None):
+                seconds, out = _time(predict_designs, runs, reg.root, workers=workers)
+                synthetic[f"{name}_workers_{workers or available_workers()}"] = seconds
+            synthetic[f"{name}_predictions"] = len(out["predictions"])
         if args.designs:
-            from surrogate.response import RESPONSE_FILE, SURFACE_FILE
-
-            found = sorted(p for p in Path(args.designs).iterdir()
-                           if (p / RESPONSE_FILE).is_file() and (p / SURFACE_FILE).is_file())
-            t = time.perf_counter()
-            out = predict_designs(found, reg.root)
-            seconds = time.perf_counter() - t
-            real = {"designs": len(found), "seconds": round(seconds, 3), "predictions": len(out["predictions"]),
-                    "per_1000_designs_s": round(1000 * seconds / max(len(found), 1), 2)}
+            links = _aliases(Path(args.designs), args.n_predict, root / "real")
+            real = {"run_folders": len(links), "distinct_designs": len({p.resolve() for p in links})}
+            for workers in (1, None):
+                real[f"in_process_workers_{workers or available_workers()}_s"], out = _time(
+                    predict_designs, links, reg.root, workers=workers)
+            real["predictions"] = len(out["predictions"])
+            command = [sys.executable, "-m", "loop.cli", "surrogate", "predict", "--registry", str(reg.root),
+                       "--json", *map(str, links)]
+            real["command_s"], done = _time(subprocess.run, command, capture_output=True, text=True)
+            if done.returncode != 0:
+                raise SystemExit(f"gripforge surrogate predict failed: {done.stderr.strip()}")
+            real["command"] = "gripforge surrogate predict --json RUN_DIR x n (a fresh process: imports included)"
     result = {
-        "predict_designs": args.n_predict, "objects": 3, "pose": "centre",
-        "predict_from_run_folders_s": {k: v["seconds"] for k, v in timings.items()},
-        "extra_s_per_design": round((timings["with"]["seconds"] - timings["without"]["seconds"]) / args.n_predict, 5),
-        "n_predictions": {k: v["predictions"] for k, v in timings.items()}, "predict_target_s": 10,
-        "real_designs_with_response": real,
+        "predict_designs": args.n_predict, "objects": 3, "pose": "centre", "predict_target_s": 10,
+        "synthetic_in_process_s": synthetic, "real_designs": real,
         "cpu": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
         "load_average_1min": os.getloadavg()[0], "code_version": code_version(),
     }

@@ -9,7 +9,8 @@
     gripforge surrogate evaluate [--logs DIR ...] [--designs DIR] [--registry DIR] [--version vN]
                                  [--report DIR] [--json]
     gripforge surrogate predict RUN_DIR [RUN_DIR ...] [--registry DIR] [--version vN]
-                                [--objects sphere,cube,coin] [--cycle 0] [--vacuum-kPa KPA] [--json]
+                                [--objects sphere,cube,coin] [--cycle 0] [--vacuum-kPa KPA] [--workers N]
+                                [--json]
 
 Errors a user can cause (a path, a log file, a parameter) print one line on
 stderr and exit with status 2.
@@ -88,10 +89,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from surrogate.workflow import predict_designs
+    from surrogate.errors import SurrogateError
+    from surrogate.predict import predict_designs
 
     objects = [o.strip() for o in args.objects.split(",") if o.strip()]
-    out = predict_designs(args.run_dirs, args.registry, args.version, objects, args.cycle, args.vacuum_kPa)
+    if args.workers is not None and args.workers < 1:
+        raise SurrogateError(f"--workers {args.workers}: give at least 1")
+    out = predict_designs(args.run_dirs, args.registry, args.version, objects, args.cycle, args.vacuum_kPa,
+                          workers=args.workers)
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
@@ -121,10 +126,7 @@ def _guarded(func):
 
 def register(subparsers) -> None:
     """Add ``surrogate`` with its ``retrain``, ``evaluate`` and ``predict`` sub-commands."""
-    from surrogate.base import MODEL_KINDS
-    from surrogate.registry import METRICS
-    from surrogate.schema import OBJECTS
-    from surrogate.workflow import DEFAULT_KIND, SPLITS
+    from surrogate.names import DEFAULT_KIND, METRICS, MODEL_KINDS, OBJECTS, SPLITS
 
     p = subparsers.add_parser("surrogate", help="learn grip force from simulated designs and grasp logs")
     sub = p.add_subparsers(dest="surrogate_command", required=True)
@@ -166,5 +168,6 @@ def register(subparsers) -> None:
     q.add_argument("--cycle", type=int, default=0, help="gripper cycle count (default 0: fresh)")
     q.add_argument("--vacuum-kPa", type=float, dest="vacuum_kPa",
                    help="gauge vacuum in kPa, negative (default: median of the training grasps)")
+    q.add_argument("--workers", type=int, help="processes reading the run folders (default: every CPU)")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=_guarded(cmd_predict))

@@ -8,7 +8,18 @@ import shutil
 import numpy as np
 import pytest
 
-from surrogate.contact import CONTACT_FEATURES, MARGIN_MM, grasp_contact_features
+import surrogate.parallel as parallel
+from fem.geometry.grasp_objects import approach_height, make_object, pose_transform
+from surrogate.contact import (
+    CLEARANCE_MM,
+    COIN_THICKNESS_MM,
+    CONTACT_FEATURES,
+    CONTACT_STIFFNESS,
+    FACING_TOL,
+    MARGIN_MM,
+    TRAVEL_FRACTION,
+    grasp_contact_features,
+)
 from surrogate.dataset import build_dataset
 from surrogate.errors import SurrogateError
 from surrogate.features import DESIGN_SCALARS, FeatureSpec
@@ -87,6 +98,55 @@ def test_contact_features_of_a_sphere_under_a_flat_face_match_the_closed_form():
     assert off["near_nodes"] == 0 and off["interference_mm3"] == 0.0
 
 
+def _every_node_contact_features(surface: ActuatedSurface, name: str, pose) -> np.ndarray:
+    """The features by their definitions (surrogate.contact's table), every node evaluated at every placement."""
+    obj = make_object(name, COIN_THICKNESS_MM)
+    x, a, c = surface.points, surface.area, surface.compliance
+    y = x + surface.displacement
+    h0 = approach_height(obj, x, surface.axis, np.eye(3), np.array([0.0, 0.0, 1.0]), CLEARANCE_MM, 0.5 * surface.step)
+    offset, rot, lift = pose_transform(*pose)
+    xy = surface.axis + offset[:2]
+    h = approach_height(obj, x, xy, rot, lift, CLEARANCE_MM, 0.5 * surface.step, cap=h0)
+    centre = np.array([xy[0], xy[1], h])
+    phi_x, _ = obj.signed_distance(x, centre, rot)
+    phi_y, n = obj.signed_distance(y, centre, rot)
+    near, pen, along = phi_x < MARGIN_MM, np.maximum(0.0, MARGIN_MM - phi_y), n @ lift
+    lateral = np.abs(n - along[:, None] * lift).sum(axis=1)
+    spring = 1.0 / (c + 1.0 / (CONTACT_STIFFNESS * a))
+    out = [h0 - h, near.sum(), a[near].sum(), phi_y.min(), (a * pen).sum(), (a * pen * lateral).sum(),
+           (a * pen)[along > FACING_TOL].sum(), ((phi_x - phi_y) * a)[near].sum(), a[phi_y < MARGIN_MM].sum()]
+    forces = []
+    for f in (25, 50, 100):
+        phi_d, n_d = obj.signed_distance(y, centre - f / 100 * TRAVEL_FRACTION * obj.height_mm * lift, rot)
+        pen_d, blocking = np.maximum(0.0, MARGIN_MM - phi_d), n_d @ lift < -FACING_TOL
+        out += [(a * pen_d).sum(), (a * pen_d)[blocking].sum(), (pen_d > 0).sum()]
+        forces += [(spring * pen_d).sum(), (spring * pen_d)[blocking].sum()]
+    force = spring * pen
+    out += [force.sum(), force[along < -FACING_TOL].sum(), (force * np.sqrt(np.maximum(0.0, 1 - along**2))).sum(),
+            np.median(c), *forces[:4]]
+    return np.asarray(out, dtype=float)
+
+
+def test_contact_features_equal_their_definitions_over_every_node(tmp_path):
+    # the bounding-sphere prefilters, the one signed-distance call and the shortcuts change nothing
+    from surrogate.response import read_surface
+    from surrogate.synthetic import write_synthetic_archive, write_synthetic_responses
+
+    ids = write_synthetic_archive(tmp_path, 2, seed=3)
+    write_synthetic_responses([tmp_path / i for i in ids], seed=3)
+    rng = np.random.default_rng(0)
+    poses = [(0.0, 0.0, 0.0, 0.0), *((*rng.uniform(-8, 8, 2), *rng.uniform(-15, 15, 2)) for _ in range(3))]
+    touching = 0
+    for surface in (read_surface(tmp_path / ids[0]), read_surface(tmp_path / ids[1]), _plane(sink_mm=1.0)):
+        for name in ("sphere", "cube", "coin"):
+            for pose in poses:
+                want = _every_node_contact_features(surface, name, pose)
+                got = grasp_contact_features(surface, name, pose)
+                np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9, err_msg=f"{name} at {pose}")
+                touching += want[CONTACT_FEATURES.index("interference_mm3")] > 0
+    assert touching >= 24  # of 36 grasps: the comparison covers contact, not only empty sums
+
+
 def test_the_dataset_carries_the_response_columns(responded, archive):
     ds = build_dataset([archive.logs_r1], responded, response=True)
     assert ds.spec.response
@@ -129,6 +189,21 @@ def test_retrain_keeps_the_current_models_features_unless_told(tmp_path, respond
     (responded / archive.ids[0] / RESPONSE_FILE).unlink()
     with pytest.raises(SurrogateError, match="gripforge lab respond"):
         predict_designs([responded / archive.ids[0]], reg, objects=["sphere"])
+
+
+def test_predictions_read_by_worker_processes_equal_those_read_in_the_caller(tmp_path, responded, archive,
+                                                                          monkeypatch):
+    reg = tmp_path / "reg"
+    retrain([archive.logs_r1], responded, reg, kind="gradient_boosting", params={"n_estimators": 20}, n_folds=3,
+            response=True, force_promote=True)
+    runs = [responded / i for i in archive.ids]
+    monkeypatch.setattr(parallel, "MIN_ITEMS_PER_WORKER", 4)
+    alone = predict_designs(runs, reg, workers=1)
+    shared = predict_designs(runs, reg, workers=2)
+    assert shared == alone and len(alone["predictions"]) == 3 * len(runs)
+    (responded / archive.ids[5] / SURFACE_FILE).unlink()
+    with pytest.raises(SurrogateError, match=f"{archive.ids[5]}.*gripforge lab respond"):
+        predict_designs(runs, reg, workers=2)
 
 
 def test_the_synthetic_responses_read_back_and_give_finite_features(tmp_path):
