@@ -4,7 +4,9 @@ A model follows the scikit-learn estimator contract: ``__init__`` stores its
 parameters unchanged (so :func:`sklearn.base.clone` and ``get_params`` work),
 ``fit(dataset)`` validates and learns, attributes learnt in ``fit`` end in
 ``_``, and ``predict(dataset)`` returns the predictive mean and standard
-deviation of the retention force (N) of every row, ``std > 0``. A fitted model
+deviation of the retention force (N) of every row, ``std > 0`` (a model
+implements ``_predict``; ``predict`` multiplies its std by the interval scale
+that :meth:`SurrogateModel.calibrate_intervals` sets, :mod:`surrogate.calibration`). A fitted model
 exports its state as plain arrays (:meth:`SurrogateModel.export_state`) that
 the registry stores without pickle, and is rebuilt from them by
 :meth:`SurrogateModel.from_state`.
@@ -63,8 +65,23 @@ class SurrogateModel(BaseEstimator):
     def fit(self, dataset) -> SurrogateModel:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def predict(self, dataset) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - abstract
+    def predict(self, dataset) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and std (N) of every row: the model's own (:meth:`_predict`), the std times the interval
+        scale set by :meth:`calibrate_intervals` (1 until then)."""
+        mean, std = self._predict(dataset)
+        return mean, std * getattr(self, "interval_scale_", 1.0)
+
+    def _predict(self, dataset) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def calibrate_intervals(self, scale: float) -> SurrogateModel:
+        """Multiply every predicted std by ``scale`` from now on (:mod:`surrogate.calibration`); a new fit
+        forgets it."""
+        self._check_fitted()
+        if isinstance(scale, bool) or not isinstance(scale, int | float) or not (np.isfinite(scale) and scale > 0):
+            raise SurrogateError(f"interval scale {scale!r}; give a finite number > 0")
+        self.interval_scale_ = float(scale)
+        return self
 
     def export_state(self) -> tuple[dict, dict]:  # pragma: no cover - abstract
         """``(extras, arrays)``: JSON-able fitted values and named arrays (numpy, or torch tensors)."""
@@ -89,6 +106,7 @@ class SurrogateModel(BaseEstimator):
                                  f"{self.spec_.to_dict()}; build the dataset with the model's spec")
 
     def _check_train_data(self, dataset, min_rows: int = 2, min_designs: int = 2) -> None:
+        self.__dict__.pop("interval_scale_", None)  # every fit starts here: a scale belongs to the old fit
         if not isinstance(getattr(dataset, "spec", None), FeatureSpec):
             raise SurrogateError(f"{type(self).__name__}.fit needs a surrogate.dataset.GraspDataset, "
                                  f"got {type(dataset).__name__}")

@@ -114,7 +114,7 @@ class PaperLinear(SurrogateModel):
         self.spec_ = dataset.spec
         return self
 
-    def predict(self, dataset) -> tuple[np.ndarray, np.ndarray]:
+    def _predict(self, dataset) -> tuple[np.ndarray, np.ndarray]:
         """OLS mean and predictive standard deviation of every row (any pose)."""
         self._check_predict_data(dataset)
         A = self._design(dataset)
@@ -234,7 +234,7 @@ class GradientBoostingSurrogate(SurrogateModel):
         self.spec_ = dataset.spec
         return self
 
-    def predict(self, dataset) -> tuple[np.ndarray, np.ndarray]:
+    def _predict(self, dataset) -> tuple[np.ndarray, np.ndarray]:
         """Mean from the squared-error trees, :math:`\\sigma = \\sqrt{a^2 w^2 + b^2}` from the quantile spread."""
         self._check_predict_data(dataset)
         mean, spread = self._raw(self.forests_, dataset.tabular(), self.z_width_)

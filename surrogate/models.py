@@ -417,7 +417,7 @@ class DeepEnsemble(SurrogateModel):
                 variances[k] = var.numpy()
         return means, variances
 
-    def predict(self, dataset) -> tuple[np.ndarray, np.ndarray]:
+    def _predict(self, dataset) -> tuple[np.ndarray, np.ndarray]:
         """Mixture mean and standard deviation (N) of every row."""
         self._check_predict_data(dataset)
         means, variances = self._member_predictions(dataset)

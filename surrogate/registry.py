@@ -13,8 +13,9 @@ Layout of a registry folder::
 The card records the kind, the parameters, the feature spec, the data
 fingerprint with its row and design counts and log files (path, SHA-256),
 the metrics, the code version (gripforge version, git commit), the seed, the
-creation time, the fitted values that are not arrays, and the SHA-256 of
-every state file.
+creation time, the fitted values that are not arrays, the interval scale
+(:mod:`surrogate.calibration`; 1 on cards written before it) and the SHA-256
+of every state file.
 
 Rules:
 
@@ -259,6 +260,7 @@ class Registry:
                 "code_version": code_version(), "seed": seed,
                 "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
                 "extras": extras, "files": {name: _sha256(tmp / name)}, "notes": notes,
+                "interval_scale": float(getattr(model, "interval_scale_", 1.0)),
             }
             return self._commit(tmp, finite_or_none(card), version)
         except BaseException:
@@ -331,6 +333,7 @@ class Registry:
                     arrays = {k: data[k] for k in data.files}
             FeatureSpec.from_dict(card["feature_spec"])
             model = cls.from_state(_restore_params(cls, card["params"]), card["extras"], arrays)
+            model.calibrate_intervals(card.get("interval_scale", 1.0))  # cards before the calibration: 1
         except SurrogateError:
             raise
         except (KeyError, RuntimeError, ValueError, TypeError, OSError, EOFError, pickle.UnpicklingError,

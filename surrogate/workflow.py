@@ -11,7 +11,10 @@
    parameters), trained in every split only on the grasps of the logs it was
    trained on, so both models are judged on the same held-out grasps and the
    comparison answers "does the new model predict unseen designs better";
-4. the new model, fitted on every grasp, is stored as the next version; the
+   every model's held-out intervals are calibrated split by split
+   (:mod:`surrogate.calibration`), which leaves its means alone;
+4. the new model, fitted on every grasp, its std scaled by the conformal
+   scale of all its out-of-fold rows, is stored as the next version; the
    ``current`` pointer moves to it only when it is better on the chosen metric
    (or promotion is forced, or there is no current model);
 5. the report (JSON, Markdown, parity and calibration plot) goes to
@@ -29,6 +32,8 @@ from sklearn.base import clone
 
 from surrogate.base import make_model, model_class, param_names
 from surrogate.baselines import PaperLinear
+from surrogate.calibration import LEVEL as CALIBRATION_LEVEL
+from surrogate.calibration import calibrate_out_of_fold
 from surrogate.dataset import build_dataset
 from surrogate.errors import SurrogateError
 from surrogate.evaluation import cross_val_predict
@@ -79,11 +84,15 @@ def _with_seed(kind: str, params: Mapping[str, Any] | None, seed: int) -> dict:
 
 
 def _scored(name: str, model, dataset, splits, train_mask=None) -> tuple[dict, tuple | None]:
+    """Out-of-fold scores of ``model``, its intervals calibrated split by split (:mod:`surrogate.calibration`);
+    also ``(mean, std, scale)``, the scale of every split's rows for the model fitted on all."""
     try:
         mean, std = cross_val_predict(model, dataset, splits, train_mask)
     except SurrogateError as exc:
         return {"name": name, "metrics": None, "error": str(exc)}, None
-    return {"name": name, "metrics": summarize(dataset.y, mean, std, dataset.objects)}, (mean, std)
+    std, split_scales, scale = calibrate_out_of_fold(dataset.y, mean, std, splits)
+    return {"name": name, "metrics": summarize(dataset.y, mean, std, dataset.objects), "interval_scale": scale,
+            "split_interval_scales": split_scales}, (mean, std, scale)
 
 
 def retrain(log_dirs: Sequence[str | Path], designs_dir: str | Path | None, registry_root: str | Path, *,
@@ -170,15 +179,21 @@ def retrain(log_dirs: Sequence[str | Path], designs_dir: str | Path | None, regi
     else:
         promoted, reason = is_better(new_entry["metrics"], cur_entry["metrics"], metric, min_gain)
 
-    final = clone(model).fit(dataset)
+    mean, std, scale = new_pred
+    final = clone(model).fit(dataset).calibrate_intervals(scale)
     metrics = {"cv": new_entry["metrics"], "split": split_info, "compared_with": current,
                "current_cv": cur_entry["metrics"] if cur_entry else None,
-               "baseline_linear_cv": base_entry["metrics"], "promotion_metric": metric}
+               "baseline_linear_cv": base_entry["metrics"], "promotion_metric": metric,
+               "interval_scale": scale, "split_interval_scales": new_entry["split_interval_scales"]}
     version = registry.save(final, dataset, metrics=metrics, notes=f"retrain; {reason}")
     if promoted:
         registry.promote(version, reason)
     registry.write_logs_state(logs, designs)
     entries[0]["name"] = f"new {version} ({kind})"
+    notes.append(f"intervals calibrated (surrogate.calibration, level {CALIBRATION_LEVEL}): each split's held-out "
+                 "std is scaled by the conformal scale of the other splits' rows "
+                 f"({', '.join(f'{s:.3g}' for s in new_entry['split_interval_scales'])}); {version} predicts "
+                 f"its std times {scale:.3g}, the scale of every split's rows")
     word = "promoted" if promoted else "kept as a candidate"
     report = {"title": f"surrogate retrain: {version}", "dataset": dataset.summary(), "split": split_info,
               "models": entries, "logs": logs, "designs": designs,
@@ -186,7 +201,6 @@ def retrain(log_dirs: Sequence[str | Path], designs_dir: str | Path | None, regi
                            "current_after": registry.current(),
                            "summary": f"{version} {word}: {reason}."},
               "notes": notes}
-    mean, std = new_pred
     folder = write_report(registry.root / "reports" / version, report, dataset.y, mean, std, dataset.objects)
     if report_dir is not None:
         write_report(report_dir, report, dataset.y, mean, std, dataset.objects)

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import re
+from statistics import NormalDist
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
@@ -130,3 +132,30 @@ def test_retrain_on_forward_campaign_rounds(tmp_path, archive, gf, capsys):
     assert rc == 0 and report["split"] == {**report["split"], "kind": "round", "rounds": ["r02"]}
     assert report["models"][0]["metrics"]["n"] == 8 * 15  # round 2's designs only, trained on round 1's
     assert out["promoted"]
+
+
+def test_retrain_stores_the_scale_of_its_out_of_fold_intervals(tmp_path, archive):
+    from surrogate.baselines import PaperLinear
+    from surrogate.calibration import conformal_scale
+    from surrogate.dataset import build_dataset
+    from surrogate.evaluation import cross_val_predict
+    from surrogate.splits import design_folds
+
+    reg = tmp_path / "reg"
+    out = retrain([archive.logs_r1], archive.designs, reg, kind="paper_linear", n_folds=4, seed=3)
+    card = Registry(reg).card(out["version"])
+    # the scale of the stored model is the conformal scale of every out-of-fold row, recomputed here
+    ds = build_dataset([archive.logs_r1], archive.designs)
+    splits = design_folds(ds, 4, 3)
+    mean, std = cross_val_predict(PaperLinear(), ds, splits)
+    scale = conformal_scale(ds.y, mean, std)
+    assert card["interval_scale"] == pytest.approx(scale) == card["metrics"]["interval_scale"]
+    assert card["interval_scale"] != 1.0 and len(card["metrics"]["split_interval_scales"]) == 4
+    model, _ = Registry(reg).load(out["version"])
+    raw = PaperLinear().fit(ds)
+    assert model.predict(ds)[1] == pytest.approx(raw.predict(ds)[1] * card["interval_scale"])
+    # the reported held-out coverage is that of the split-by-split calibrated intervals
+    report = json.loads((reg / "reports" / out["version"] / "report.json").read_text())
+    assert any(n.startswith("intervals calibrated") for n in report["notes"])
+    cov = report["models"][0]["metrics"]["coverage"]["90"]
+    assert cov != float(np.mean(np.abs(ds.y - mean) <= NormalDist().inv_cdf(0.95) * std))

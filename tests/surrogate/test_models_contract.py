@@ -10,6 +10,8 @@ reaches near-zero error; the registry round trip predicts identically.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -110,6 +112,21 @@ class ModelContract:
         assert loaded.get_params() == model.get_params()
         for a, b in zip(model.predict(easy[1]), loaded.predict(easy[1]), strict=True):
             np.testing.assert_array_equal(a, b)
+
+    def test_an_interval_scale_multiplies_the_std_and_survives_the_registry(self, fitted, easy, tmp_path):
+        model, _, _ = fitted
+        mean, std = model.predict(easy[1])
+        calibrated = copy.deepcopy(model).calibrate_intervals(0.5)
+        cal_mean, cal_std = calibrated.predict(easy[1])
+        np.testing.assert_array_equal(cal_mean, mean)
+        np.testing.assert_allclose(cal_std, 0.5 * std, rtol=1e-15)
+        reg = Registry(tmp_path / "reg", create=True)
+        loaded, card = reg.load(reg.save(calibrated, easy[0]))
+        assert card["interval_scale"] == 0.5
+        np.testing.assert_array_equal(loaded.predict(easy[1])[1], cal_std)
+        for bad in (0.0, -1.0, float("nan"), True, "2"):
+            with pytest.raises(SurrogateError, match="interval scale"):
+                copy.deepcopy(model).calibrate_intervals(bad)
 
     def test_unfitted_and_mismatched_data_are_refused(self, fitted):
         model, _, _ = fitted
