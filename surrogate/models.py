@@ -20,11 +20,13 @@ trained on standardised forces with the :math:`\\beta`-NLL loss
 
 where :math:`\\lfloor\\cdot\\rfloor` stops the gradient. :math:`M` members
 differ in their initial weights, their batch order and their grouped
-validation designs (early stopping on the validation Gaussian NLL, keeping the
-best epoch; on noise-free data, where the NLL of unseen designs grows without
-bound as the variance shrinks, stop on the validation mean squared error
-instead, ``stop_on='mse'``). The ensemble predicts the moments of the mixture (Lakshminarayanan
-et al. 2017),
+validation designs (early stopping on the validation mean squared error of the
+predicted mean, keeping the best epoch; ``stop_on='nll'`` stops on the
+validation NLL instead, which stops earlier: on the 100 baseline designs with
+the response features, design-grouped 5-fold R^2 0.591 on average over four
+seeds against 0.648 on the MSE, which was ahead on every seed; the variances
+are left to the interval calibration, :mod:`surrogate.calibration`). The
+ensemble predicts the moments of the mixture (Lakshminarayanan et al. 2017),
 
 .. math::
 
@@ -199,7 +201,7 @@ class DeepEnsemble(SurrogateModel):
     max_epochs : int
         Upper bound on passes over the training designs.
     patience : int
-        Epochs without a better validation NLL before a member stops.
+        Epochs without a better validation score (``stop_on``) before a member stops.
     batch_designs : int
         Designs per step; a step uses every grasp of its designs, so the
         encoder runs once per design per epoch however many grasps it has.
@@ -209,9 +211,9 @@ class DeepEnsemble(SurrogateModel):
         :math:`\\beta` of the loss, in [0, 1].
     val_fraction : float
         Share of the training designs each member holds out for early stopping.
-    stop_on : {'nll', 'mse'}
-        Validation score of early stopping: the likelihood's NLL (for the hurdle, its loss at
-        :math:`\\beta = 0`), or the squared error of the predicted mean force.
+    stop_on : {'mse', 'nll'}
+        Validation score of early stopping: the squared error of the predicted mean force, or the
+        likelihood's NLL (for the hurdle, its loss at :math:`\\beta = 0`).
     likelihood : {'gaussian', 'hurdle'}
         A Gaussian on the force, or the hurdle of the module docstring (hold or not, then the force).
     hold_threshold_N : float
@@ -229,7 +231,7 @@ class DeepEnsemble(SurrogateModel):
     def __init__(self, n_members: int = 5, channels: int = 8, hidden: int = 64,
                  pooled: Sequence[int] | None = None, max_epochs: int = 200, patience: int = 20,
                  batch_designs: int = 8, lr: float = 2e-3, weight_decay: float = 1e-4,
-                 beta: float = 0.5, val_fraction: float = 0.2, stop_on: str = "nll", likelihood: str = "gaussian",
+                 beta: float = 0.5, val_fraction: float = 0.2, stop_on: str = "mse", likelihood: str = "gaussian",
                  hold_threshold_N: float = 0.05, seed: int = 0, num_threads: int = 1) -> None:
         self.n_members = n_members
         self.channels = channels

@@ -3,7 +3,7 @@
 A ``--response`` model reads each run folder's ``response.json`` and
 ``response.npz`` and computes the contact features of every (design, object,
 pose) it predicts (:mod:`surrogate.contact`). This times
-:func:`surrogate.workflow.predict_designs` on the same 1,000 synthetic run
+:func:`surrogate.predict.predict_designs` on the same 1,000 synthetic run
 folders (:func:`surrogate.synthetic.write_synthetic_archive`, with
 :func:`surrogate.synthetic.write_synthetic_responses`: 2,704 surface nodes
 each, as many as a 4 mm design's) for two default deep ensembles fitted on the
@@ -39,10 +39,10 @@ from surrogate.archive import read_designs
 from surrogate.dataset import build_dataset
 from surrogate.models import DeepEnsemble
 from surrogate.parallel import available_workers
+from surrogate.predict import predict_designs
 from surrogate.registry import Registry, code_version
 from surrogate.response import RESPONSE_FILE, SURFACE_FILE
 from surrogate.synthetic import write_synthetic_archive, write_synthetic_logs, write_synthetic_responses
-from surrogate.workflow import predict_designs
 
 
 def _time(func, *args, **kwargs):

@@ -10,7 +10,7 @@ per object). It times
 * ``predict_in_memory``: 1,000 designs x 3 objects at the centre pose, the
   designs already read;
 * ``predict_from_run_folders``: the same through
-  :func:`surrogate.workflow.predict_designs`, reading 1,000 run folders
+  :func:`surrogate.predict.predict_designs`, reading 1,000 run folders
   (written once to a temporary folder first, untimed);
 
 and prints one JSON object (also written to ``--out``). Targets (issue 6):
@@ -34,9 +34,9 @@ import numpy as np
 from surrogate.archive import read_design
 from surrogate.dataset import query_dataset
 from surrogate.models import DeepEnsemble
+from surrogate.predict import predict_designs
 from surrogate.registry import Registry, code_version
 from surrogate.synthetic import synthetic_dataset, write_synthetic_archive
-from surrogate.workflow import predict_designs
 
 
 def main() -> None:
