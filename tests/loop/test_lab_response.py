@@ -54,7 +54,9 @@ def test_the_response_is_the_grasp_models_mechanics_without_an_object(designs):
     # the surface file is the whole gripper: the half model's surface and its mirror image
     n = model.surf.nodes.size
     np.testing.assert_allclose(surfaces["points_mm"][n:], surfaces["points_mm"][:n] * [-1.0, 1.0, 1.0])
-    np.testing.assert_allclose(surfaces["displacement_mm"][:n], surface)
+    # two solves of the same system: equal to round-off (multithreaded BLAS sums in another order), the
+    # numerically zero components included
+    np.testing.assert_allclose(surfaces["displacement_mm"][:n], surface, rtol=1e-7, atol=1e-9 * np.abs(surface).max())
     assert surfaces["area_mm2"].shape == (2 * n,) and np.all(surfaces["area_mm2"] > 0)
     c = surfaces["compliance_mm_per_N"]
     assert c.shape == (2 * n,) and np.all(c > 0) and 1 <= resp["patches"] <= 80
