@@ -61,11 +61,12 @@ log-normal holding part, the lab's noise model, was tried first: its mean
 :math:`e^{\\mu + \\sigma^2/2}` blew up on designs unlike the training ones,
 R^2 -1.24 against the Gaussian ensemble's 0.47 on 180 campaign designs.)
 
-Reproducibility: each fit and predict runs with ``num_threads`` intra-op
-threads, ``torch.use_deterministic_algorithms(True)`` and a forked RNG
-seeded from ``seed`` (member :math:`k` uses ``seed * 1000 + k``), restoring
-the caller's torch settings afterwards; the same data, parameters and thread
-count give bit-identical predictions.
+Reproducibility: each fit runs with ``num_threads`` intra-op threads,
+``torch.use_deterministic_algorithms(True)`` and a forked RNG seeded from
+``seed`` (member :math:`k` uses ``seed * 1000 + k``), each predict with
+``num_threads`` threads (its CPU kernels are deterministic without the
+switch), restoring the caller's torch settings afterwards; the same data,
+parameters and thread count give bit-identical predictions.
 """
 
 from __future__ import annotations
