@@ -22,7 +22,7 @@ from typing import Any
 
 _EXPORTS = {
     "SurrogateError": "surrogate.errors",
-    "LOG_COLUMNS": "surrogate.schema", "OBJECTS": "surrogate.schema", "read_log_store": "surrogate.schema",
+    "LOG_COLUMNS": "surrogate.schema", "OBJECTS": "surrogate.names", "read_log_store": "surrogate.schema",
     "DesignRecord": "surrogate.archive", "read_design": "surrogate.archive",
     "FeatureSpec": "surrogate.features",
     "GraspDataset": "surrogate.dataset", "build_dataset": "surrogate.dataset", "query_dataset": "surrogate.dataset",
@@ -31,6 +31,7 @@ _EXPORTS = {
     "PaperLinear": "surrogate.baselines", "GradientBoostingSurrogate": "surrogate.baselines",
     "DeepEnsemble": "surrogate.models",
     "cross_val_predict": "surrogate.evaluation", "summarize": "surrogate.metrics",
+    "conformal_scale": "surrogate.calibration", "calibrate_out_of_fold": "surrogate.calibration",
     "Registry": "surrogate.registry",
     "retrain": "surrogate.workflow", "evaluate": "surrogate.workflow", "predict_designs": "surrogate.predict",
 }

@@ -106,6 +106,7 @@ def test_predict_json_at_a_given_cycle_and_vacuum(linear_registry, archive, gf, 
     (["evaluate", "--registry", "{reg}", "--version", "v9"], "no version v9"),
     (["predict", "{tmp}/nowhere", "--registry", "{reg}"], "nowhere.*no such run folder"),
     (["predict", "{designs}/d0000", "--registry", "{reg}", "--objects", "banana"], r"objects \['banana'\]"),
+    (["predict", "{designs}/d0000", "--registry", "{reg}", "--workers", "0"], "--workers 0: give at least 1"),
 ])
 def test_user_errors_print_one_line_and_exit_2(tmp_path, archive, linear_registry, gf, capsys, args, needle):
     bad = tmp_path / "bad_logs"
