@@ -216,13 +216,10 @@ def test_floating_island_in_single_precision_falls_back_under_auto() -> None:
 
 
 def test_float32_factor_breakdown_names_the_precision_option() -> None:
+    """precision 'single' does not fall back: the zero pivot of the float32 factor is one error naming the option."""
     model = _model(_gripper(2, shape=[20, 20], emin_ratio=1e-12), SINGLE)
-    try:
-        ev = model.evaluate(_island(model.grid))
-    except FemError as exc:
-        assert "precision" in str(exc), str(exc)
-    else:
-        assert _finite(ev) and _honest(ev)
+    with pytest.raises(FemError, match=r"float32 factor broke down.*precision 'auto'"):
+        model.evaluate(_island(model.grid))
 
 
 def test_direct_double_factor_accepts_a_floating_island_at_emin_1e9() -> None:
@@ -490,18 +487,27 @@ def test_optimising_from_all_void_stays_finite(cost: str) -> None:
 
 @pytest.mark.parametrize("cost", ["lin", "unpen", "compliance"])
 def test_optimising_from_all_solid_returns_a_finite_design(cost: str) -> None:
-    """The volume constraint is violated 3-fold at the start; the loop still returns, finite, with a status."""
+    """The volume constraint is violated 3-fold at the start; each step goes the full move towards feasibility."""
     scene = scene_from_dict(_gripper(3))
     design = optimize(scene, np.ones((1, scene.grid.n_elements)), Settings(cost=cost, max_iter=3), progress=False)
-    assert design.iterations == 3
+    _assert_full_steps_towards_the_volume_limit(design)
+
+
+def _assert_full_steps_towards_the_volume_limit(design) -> None:
+    """From all solid (volume 1 against a limit of 0.3) MMA moves every variable by the move limit 0.1 each step."""
+    assert design.iterations == 3 and design.reason
     assert np.all(np.isfinite([h["cost"] for h in design.history]))
-    assert design.status in ("max_iter", "failed") and design.reason
+    np.testing.assert_allclose([h["change"] for h in design.history], 0.1, atol=1e-6)
+    volumes = [h["vol1"] for h in design.history]
+    violations = [h["max_constraint"] for h in design.history]
+    assert np.all(np.diff(volumes) < -0.05), volumes
+    assert np.all(np.diff(violations) < 0) and violations[-1] > 0, violations  # still infeasible after 3 steps
 
 
 def test_optimising_from_all_solid_with_the_exponential_penalty_returns_a_design() -> None:
     scene = scene_from_dict(_gripper(3))
     design = optimize(scene, np.ones((1, scene.grid.n_elements)), Settings(cost="exp", max_iter=3), progress=False)
-    assert design.status in ("max_iter", "failed") and design.reason
+    _assert_full_steps_towards_the_volume_limit(design)
 
 
 # --- no load at all ------------------------------------------------------------------------
@@ -740,11 +746,6 @@ def test_free_rigid_body_mode_in_2d_fails_loudly() -> None:
 
 @pytest.mark.parametrize("dim", [2, 3])
 def test_free_rigid_body_mode_is_rejected_naming_the_supports(dim: int) -> None:
-    d = _mechanism(dim)
-    try:
-        model = _model(d)
-        ev = model.evaluate(model.scene.uniform_design())
-    except FemError as exc:
-        assert "support" in str(exc), str(exc)
-    else:
-        assert not ev.converged and "support" in ev.reason, (ev.converged, ev.reason)
+    free = "translation x" if dim == 2 else "translation y"
+    with pytest.raises(FemError, match=rf"supports: .*1 rigid-body motion\(s\) free \({free}\).*fix more components"):
+        _model(_mechanism(dim))

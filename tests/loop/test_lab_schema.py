@@ -17,6 +17,7 @@ from loop.lab.schema import (
     validate_rows,
     write_log,
 )
+from surrogate import schema as surrogate_schema
 from tests.loop.lab_scenes import good_row
 
 NAMES = ("design_id", "object", "dx_mm", "dy_mm", "tx_deg", "ty_deg", "repeat", "cycle", "vacuum_kPa", "force_N",
@@ -35,7 +36,6 @@ def test_columns_are_the_shared_names_in_order_with_their_types():
 
 
 def test_the_surrogate_reads_the_same_columns():
-    surrogate_schema = pytest.importorskip("surrogate.schema")
     assert tuple(surrogate_schema.LOG_COLUMNS) == NAMES
 
 

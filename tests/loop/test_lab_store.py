@@ -13,6 +13,7 @@ from loop.errors import LoopError
 from loop.lab import store as store_module
 from loop.lab.schema import COLUMN_NAMES, rows_to_table, validate_rows, write_log
 from loop.lab.store import LogStore
+from surrogate import schema as surrogate_schema
 from tests.loop.lab_scenes import good_row
 
 
@@ -135,7 +136,6 @@ def test_parquet_and_jsonl_logs_import_and_the_store_is_locked_while_importing(t
 
 
 def test_the_surrogate_reads_the_store(tmp_path):
-    surrogate_schema = pytest.importorskip("surrogate.schema")
     st = LogStore(tmp_path / "store")
     st.import_files([_csv(tmp_path / "log.csv", [good_row(repeat=str(r)) for r in range(3)])])
     rows = surrogate_schema.read_log_store([tmp_path / "store"])
