@@ -200,15 +200,21 @@ def test_a_result_no_better_than_its_start_is_reported_failed() -> None:
     assert d.status in STATUSES
 
 
-def test_status_after_one_tiny_step_agrees_with_the_cost_comparison() -> None:
+def test_a_step_that_improves_the_cost_ends_at_the_cap_not_failed() -> None:
     scene = scene_from_dict(small_gripper(2, 1))
-    d = optimize(scene, scene.uniform_design(), Settings(cost="lin", max_iter=1, move=1e-9), progress=False)
-    assert d.iterations == 1
-    assert np.abs(d.x - scene.uniform_design()).max() <= 1e-9 * (1 + 1e-6)
-    if not d.cost_value < d.initial_cost:
-        assert d.status == "failed" and "no better than its start" in d.reason
-    else:
-        assert d.status == "max_iter"
+    d = optimize(scene, scene.uniform_design(), Settings(cost="lin", max_iter=1, move=0.1), progress=False)
+    assert d.iterations == 1 and d.cost_value < 0.5 * d.initial_cost  # 3858 -> 1788 on this scene
+    assert d.status == "max_iter" and d.reason == "reached the iteration cap of 1"
+
+
+def test_a_run_that_ends_worse_than_its_start_is_failed_naming_both_costs() -> None:
+    """From all solid (volume 1 against 0.3) the volume constraint drives the lin cost from -0.57 to +1.7 in 3 steps."""
+    scene = scene_from_dict(small_gripper(2, 1))
+    x = np.ones_like(scene.uniform_design())
+    d = optimize(scene, x, Settings(cost="lin", max_iter=3, move=0.1), progress=False)
+    assert d.iterations == 3 and d.cost_value > d.initial_cost + 1.0
+    assert d.status == "failed"
+    assert d.reason.startswith(f"no better than its start: cost {d.cost_value:.6g} vs initial {d.initial_cost:.6g}")
 
 
 def test_stalled_rule_fires_and_is_reported() -> None:
