@@ -69,7 +69,8 @@ def run_one(loop: str, seed: int, out: str, config: str) -> dict:
         best_so_far.append(best)
     forces = [float((t.get("measured") or {}).get("sphere") or 0.0) for t in status["tested"]]
     return {"loop": loop, "seed": seed, "campaign": cfg.name, "rounds_done": result.rounds_done,
-            "message": result.message, "seconds_this_call": seconds, "tested": len(status["tested"]),
+            "message": result.message.replace(f"{ROOT}{os.sep}", ""),  # repo-relative in the report
+            "seconds_this_call": seconds, "tested": len(status["tested"]),
             "best_sphere_N": best, "best_so_far_by_round": best_so_far, "tested_sphere_N": forces,
             "best_design": status["best"][0]["design_id"] if status["best"] else None}
 

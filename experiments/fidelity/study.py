@@ -23,7 +23,7 @@ Usage::
     python experiments/fidelity/study.py --designs 0-4 &      # two processes share the runs
     python experiments/fidelity/study.py --designs 5-9
     MKL_NUM_THREADS=1 python experiments/fidelity/study.py --seeds 2 --levels 2d,4mm --max-iter 5 \\
-        --runs /tmp/fid/runs --out /tmp/fid/report   # a smoke test
+        --runs runs/fid-smoke/runs --out runs/fid-smoke/report   # a smoke test
 
 The default leaves out ``1mm``: on this 2-core machine one 2 mm iteration takes seconds
 and a 1 mm one (250,000 hexes, 0.8 M dofs) minutes, so a 300-iteration 1 mm run takes hours.
@@ -84,6 +84,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help=f"metrics whose rank correlation decides, from {','.join(measures.RANKED)}")
     p.add_argument("--report-only", action="store_true", help="write the report from the finished runs only")
     return p.parse_args(argv)
+
+
+def repo_relative(path: str) -> str:
+    """``path`` relative to the repository root when it lies inside it (reports hold no path of this machine)."""
+    full = Path(path).resolve()
+    return os.path.relpath(full, ROOT) if full.is_relative_to(ROOT) else str(full)
 
 
 def settings_table(args: argparse.Namespace) -> dict:
@@ -164,7 +170,7 @@ def write_report(args: argparse.Namespace, levels: list[str], reference: str) ->
     rss = [r["rss_after_imports_MB"] for r in rows if r.get("rss_after_imports_MB")]
     meta = {
         "command": " ".join(["python", "experiments/fidelity/study.py", *sys.argv[1:]]),
-        "base": args.base, "base_name": load_scene(args.base).name, "designs": args.seeds,
+        "base": repo_relative(args.base), "base_name": load_scene(args.base).name, "designs": args.seeds,
         "genome_rule": one.GENOME_RULE, "set_seed": args.set_seed, "stride": args.stride,
         "settings": settings_table(args), "levels": levels, "reference": reference, "screen_by": screen_by,
         "min_rho": args.min_rho, "lab": None if args.no_lab else {
