@@ -1,8 +1,8 @@
 """``gripforge optimize``: kill and resume, the run folder, and user errors.
 
-The kill test runs the command as a subprocess, waits until its checkpoint has advanced, sends SIGKILL,
-reruns the same command to completion and compares the design with an uninterrupted run (exact solves,
-so the two must agree bit for bit).
+The kill test runs the command as a subprocess that holds still right after its checkpoint of iteration 6
+is on disk (no race with the poll), sends it SIGKILL, reruns the same command to completion and compares the
+design with an uninterrupted run (exact solves, so the two must agree bit for bit).
 """
 
 from __future__ import annotations
@@ -92,12 +92,26 @@ def _env() -> dict:
     return {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
 
 
-def _checkpoint_iteration(path: Path) -> int:
-    try:
-        with np.load(path) as data:
-            return int(data["iteration"])
-    except Exception:  # not there yet (the write is atomic, but be lenient while polling)
-        return -1
+#: The victim: ``gripforge optimize`` whose checkpoint writer, once the checkpoint of iteration ``KILL_AT`` is on
+#: disk, writes a marker file and waits to be killed, so the SIGKILL lands at a known point, however loaded the
+#: machine (the marker's path is argv[1], the command's arguments follow).
+KILL_AT = 6
+VICTIM = f"""
+import sys, time
+import fem.optimize
+from loop.cli import main
+
+save = fem.optimize.atomic_save_npz
+
+def save_then_hold(path, **arrays):
+    save(path, **arrays)
+    if str(path).endswith("checkpoint.npz") and int(arrays["iteration"]) >= {KILL_AT}:
+        open(sys.argv[1], "w").close()
+        time.sleep(600)
+
+fem.optimize.atomic_save_npz = save_then_hold
+sys.exit(main(sys.argv[2:]))
+"""
 
 
 # --- kill and resume ----------------------------------------------------------------------------------
@@ -108,18 +122,20 @@ def runs(files: dict) -> dict:
     root = files["root"]
     whole, killed = root / "whole", root / "killed"
     logs = {name: open(root / f"{name}.log", "wb") for name in ("whole", "killed")}
+    ref = victim = None
     try:
         # the uninterrupted run goes on beside the one we kill
         ref = subprocess.Popen(_command(files, whole), cwd=REPO, env=_env(), stdout=logs["whole"],
                                stderr=subprocess.STDOUT)
-        victim = subprocess.Popen(_command(files, killed), cwd=REPO, env=_env(), stdout=logs["killed"],
-                                  stderr=subprocess.STDOUT)
+        marker = root / "victim-holds"
+        victim = subprocess.Popen([sys.executable, "-c", VICTIM, str(marker), *_command(files, killed)[3:]],
+                                  cwd=REPO, env=_env(), stdout=logs["killed"], stderr=subprocess.STDOUT)
         ckpt = killed / "checkpoint.npz"
         deadline = time.monotonic() + 120
-        while _checkpoint_iteration(ckpt) < 6:  # past the first checkpoint: it has advanced
-            assert victim.poll() is None, "the run ended before it could be killed: give it more iterations"
-            assert time.monotonic() < deadline, "no checkpoint appeared"
-            time.sleep(0.01)
+        while not marker.exists():  # the victim holds still once its checkpoint of iteration KILL_AT is written
+            assert victim.poll() is None, (root / "killed.log").read_text()[-2000:]
+            assert time.monotonic() < deadline, "no checkpoint appeared in 120 s"
+            time.sleep(0.05)
         victim.send_signal(signal.SIGKILL)
         victim.wait(timeout=30)
         with np.load(ckpt) as data:
@@ -129,6 +145,9 @@ def runs(files: dict) -> dict:
         resumed = subprocess.run(_command(files, killed), cwd=REPO, env=_env(), capture_output=True, timeout=300)
         assert ref.wait(timeout=300) == 0, (root / "whole.log").read_text()[-2000:]
     finally:
+        for proc in (ref, victim):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
         for fh in logs.values():
             fh.close()
     return {"whole": whole, "killed": killed, "victim_rc": victim.returncode, "at_kill": at_kill,
@@ -137,8 +156,7 @@ def runs(files: dict) -> dict:
 
 def test_killed_run_is_really_killed_mid_run(runs: dict) -> None:
     assert runs["victim_rc"] == -signal.SIGKILL
-    assert 6 <= runs["at_kill"]["iteration"] < MAX_ITER
-    assert runs["at_kill"]["iteration"] % 3 == 0
+    assert runs["at_kill"]["iteration"] == KILL_AT < MAX_ITER
     assert not runs["killed_left_result"]
 
 
