@@ -10,9 +10,11 @@ Every key, with its default (relative paths are relative to the config file)::
     trials_per_round = 16          # screening trials asked per round (open loop: = designs_per_round)
     promote = 6                    # best screening trials re-optimised at the full fidelity per round
     designs_per_round = 3          # designs sent to the lab per round (<= promote)
-    out = "campaigns"
+    out = "runs"                   # default: runs/ under the current folder (loop.defaults.RUNS_ROOT), where
+                                   # `campaign status NAME` looks; a value given is relative to the config file
     storage = "journal"            # journal file in the campaign folder, "journal:PATH", or an RDB URL
-                                   # without a password (loop.campaign.secrets says where it comes from)
+                                   # without a password in any form (user info or a query parameter such as
+                                   # ?password=): loop.campaign.secrets says where the password comes from
 
     [cost]                         # the TO cost (fem.optimize.Settings: cost, n, A, B, E_id, penalty_weight)
     kind = "lin"
@@ -74,6 +76,9 @@ Every key, with its default (relative paths are relative to the config file)::
 
 Reading is strict: an unknown key, a wrong type or a value out of range is a
 :class:`loop.errors.LoopError` that names the key (``fidelity.full.scene``).
+Every number anywhere in the file (``[optimize]``, ``[space]``, ``[lab.virtual]``,
+``[surrogate.params]`` included) must be finite and within :data:`MAX_MAGNITUDE`
+(``seed``: an integer in [0, 2**32)); ``nan``, ``inf`` or ``-1e300`` name their key.
 """
 
 from __future__ import annotations
@@ -86,10 +91,13 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from loop.campaign.secrets import check_url, redact
 from loop.campaign.space import SearchSpace
+from loop.defaults import RUNS_ROOT
 from loop.errors import LoopError
 
-__all__ = ["ACQUISITIONS", "BACKENDS", "MODES", "PRIORS", "SAMPLERS", "AcquisitionConfig", "CampaignConfig",
+__all__ = ["ACQUISITIONS", "BACKENDS", "MAX_MAGNITUDE", "MODES", "PRIORS", "SAMPLERS", "AcquisitionConfig",
+           "CampaignConfig",
            "Fidelity", "LabConfig", "Objective", "SamplerConfig", "SurrogateConfig", "load_config", "resolve_storage"]
 
 MODES = ("closed_loop", "open_loop")
@@ -99,6 +107,11 @@ PRIORS = ("cost", "closing")
 BACKENDS = ("virtual", "rig")
 OBJECTIVE_KINDS = ("force", "robust", "durable")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
+#: The largest magnitude of a number in a campaign config: no count, time, force, pressure or parameter of a
+#: campaign comes near it, and a value beyond it (``-1e300``) would overflow a score or hang a loop.
+MAX_MAGNITUDE = 1e9
+#: The seed is an integer in [0, SEED_LIMIT) (NumPy's and Optuna's samplers take 32-bit seeds).
+SEED_LIMIT = 2**32
 _TOP = {"name", "description", "seed", "mode", "rounds", "trials_per_round", "promote", "designs_per_round", "out",
         "storage", "cost", "optimize", "fidelity", "space", "sampler", "acquisition", "surrogate", "lab", "selection"}
 _COST_KEYS = {"kind": "cost", "n": "n", "A": "A", "B": "B", "E_id": "E_id", "penalty_weight": "penalty_weight"}
@@ -325,7 +338,7 @@ class CampaignConfig:
             "name": self.name, "source": str(self.source), "description": self.description, "mode": self.mode,
             "seed": self.seed, "rounds": self.rounds, "trials_per_round": self.trials_per_round,
             "promote": self.promote, "designs_per_round": self.designs_per_round, "out": str(self.out_root),
-            "storage": self.storage, "screening": self.screening.as_dict(), "full": self.full.as_dict(),
+            "storage": redact(self.storage), "screening": self.screening.as_dict(), "full": self.full.as_dict(),
             "space": self.space.as_dict(), "sampler": {"kind": self.sampler.kind, **self.sampler.options},
             "acquisition": {"kind": self.acquisition.kind, "kappa": self.acquisition.kappa,
                             "xi": self.acquisition.xi, "prior": self.acquisition.prior,
@@ -541,12 +554,7 @@ def _storage(top: _Table, base: Path) -> str:
             raise top.fail("storage", "= 'journal:' needs a file path, e.g. 'journal:optuna.journal'")
         return f"journal:{(base / path).resolve()}"
     if re.match(r"^[a-z][a-z0-9+]*://", value):
-        from loop.campaign.secrets import redact, url_password
-
-        if url_password(value) is not None:  # campaign.json and the workers' record keep the config
-            raise top.fail("storage", f"= {redact(value)!r} holds a password; drop it from the URL and give it by "
-                                      "GRIPFORGE_DB_PASSWORD, PGPASSWORD, ~/.pgpass or --storage-secret FILE")
-        return value
+        return check_url(value, f"{top.src}: storage")  # no password, any form
     raise top.fail("storage", f"= {value!r}; give 'journal', 'journal:PATH' or an RDB URL such as "
                               "'sqlite:///campaign.db' or 'postgresql://user@host/db'")
 
@@ -562,6 +570,27 @@ def _check_limits(space: SearchSpace, scene_path: Path, src: Path) -> None:
     bad = sorted(set(space.limits) - set(names))
     if bad:
         raise LoopError(f"{src}: space.limits names {bad}, which are not materials of {scene_path} ({names})")
+
+
+def _check_numbers(value: Any, key: str, src: Path) -> None:
+    """Every number below ``value`` finite and within :data:`MAX_MAGNITUDE`; the seed in [0, 2**32)."""
+    if isinstance(value, Mapping):
+        for k, v in value.items():
+            _check_numbers(v, f"{key}.{k}" if key else str(k), src)
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _check_numbers(v, f"{key}[{i}]", src)
+    elif isinstance(value, (int, float)) and not isinstance(value, bool):
+        if key == "seed":
+            if isinstance(value, int) and not 0 <= value < SEED_LIMIT:
+                raise LoopError(f"{src}: seed = {value}: give an integer in [0, {SEED_LIMIT}), e.g. seed = 0")
+            return
+        if not math.isfinite(value):
+            raise LoopError(f"{src}: {key} = {value!r} is not a finite number; give a finite value (or drop "
+                            f"{key.rsplit('.', 1)[-1]} for its default)")
+        if abs(value) > MAX_MAGNITUDE:
+            raise LoopError(f"{src}: {key} = {value!r} is beyond any sensible value (|x| <= {MAX_MAGNITUDE:g}); "
+                            "check the number (a typo in the exponent?)")
 
 
 def load_config(path: str | os.PathLike[str]) -> CampaignConfig:
@@ -582,6 +611,7 @@ def load_config(path: str | os.PathLike[str]) -> CampaignConfig:
         raise LoopError(str(exc)) from None
     top = _Table(data, "", src)
     top.check(_TOP)
+    _check_numbers(data, "", src)
     base = src.parent
     name = top.get("name", str)
     if not _NAME.match(name):
@@ -613,7 +643,11 @@ def load_config(path: str | os.PathLike[str]) -> CampaignConfig:
     surrogate = _surrogate(top, open_loop)
     sel = top.sub("selection")
     sel.check({"diversity"})
-    out_root = (base / top.get("out", str, "campaigns")).resolve()
+    out = top.get("out", str, None)
+    if out is not None and not out.strip():
+        raise top.fail("out", "is empty; give a folder (relative to the config file), or drop it for runs/ under "
+                              "the current folder")
+    out_root = (Path.cwd() / RUNS_ROOT).resolve() if out is None else (base / out).resolve()
     return CampaignConfig(name, src.resolve(), top.get("description", str, ""), mode, seed, rounds, trials, promote,
                           designs, out_root, _storage(top, base), screening, full, space, sampler, acquisition,
                           surrogate, lab, sel.get("diversity", bool, True))

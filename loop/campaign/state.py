@@ -133,7 +133,16 @@ class CampaignPaths:
 
     # --- records ------------------------------------------------------------------------
     def read_config(self) -> dict:
-        return _read(self.config_file, "campaign config record")
+        """``campaign.json``; one whose recorded storage URL holds a password (an older gripforge wrote it) is
+        refused, so that no command prints or uses it."""
+        from loop.campaign.secrets import SECRET_HINT, url_secrets
+
+        data = _read(self.config_file, "campaign config record")
+        storage = (data.get("config") or {}).get("storage") if isinstance(data, dict) else None
+        if isinstance(storage, str) and url_secrets(storage):
+            raise LoopError(f"{self.config_file}: config.storage holds a database password; delete it from there "
+                            f"and from the campaign config, and {SECRET_HINT}")
+        return data
 
     def read_rounds(self) -> list[dict]:
         """Every round record (empty before the first round)."""

@@ -12,7 +12,18 @@ Storage specs (``CampaignConfig.storage_spec``):
   retried with backoff), with the password from the environment or a file
   (:mod:`loop.campaign.secrets`) passed to the driver apart from the URL and
   pre-ping on pooled connections. Opening is retried too (the server may be
-  starting; several processes may create Optuna's tables at once).
+  starting; several processes may create Optuna's tables at once), each
+  connection attempt bounded by ``connect_timeout`` (:data:`CONNECT_TIMEOUT_S`
+  unless the URL names one). A URL that carries a password is refused
+  (:func:`loop.campaign.secrets.check_url`).
+
+A journal file with a line that is not a journal record (a torn or garbage
+line) is a :class:`~loop.errors.LoopError` naming the file and the line, not
+a ``JSONDecodeError`` from deep inside Optuna.
+
+Read-only commands (``campaign status``, ``report``) give up after a few
+seconds: :func:`storage_defaults` sets the retry policy, the secret file and the
+progress printer that :func:`open_storage` uses when its caller passes none.
 
 Studies: one per round, ``<name>/r<kk>`` (its objective is the scorer of that
 round, so values told in one study are comparable), and ``<name>/full`` for
@@ -21,14 +32,42 @@ the promoted full-fidelity runs. All directions maximise.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import hashlib
+import json
+import math
+import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 from loop.errors import LoopError
 
-__all__ = ["full_study_name", "make_sampler", "open_storage", "open_study", "round_study_name", "sampler_seed"]
+__all__ = ["CONNECT_TIMEOUT_S", "full_study_name", "make_sampler", "open_storage", "open_study", "round_study_name",
+           "sampler_seed", "storage_defaults"]
+
+#: The longest one connection attempt to a database server may take (s), unless the URL sets ``connect_timeout``.
+CONNECT_TIMEOUT_S = 10
+#: What :func:`open_storage` uses for the arguments its caller leaves out (:func:`storage_defaults`).
+_DEFAULTS: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextVar("gripforge_storage_defaults",
+                                                                                   default=None)
+
+
+@contextlib.contextmanager
+def storage_defaults(secret_file: str | None = None, retry: Any = None,
+                     say: Callable[[str], None] | None = None) -> Iterator[None]:
+    """Within the block, :func:`open_storage` calls that leave ``secret_file``, ``retry`` or ``say`` out use these.
+
+    The read-only commands wrap :func:`loop.campaign.report.campaign_status` in it, so that a database that is
+    down costs ``--retry-for`` seconds (with a line per retry), not the 600 s of a worker's policy.
+    """
+    token = _DEFAULTS.set({"secret_file": secret_file, "retry": retry, "say": say})
+    try:
+        yield
+    finally:
+        _DEFAULTS.reset(token)
 
 
 def _optuna() -> Any:
@@ -39,7 +78,7 @@ def _optuna() -> Any:
 
 
 def open_storage(spec: str, secret_file: str | None = None, retry: Any = None,
-                 say: Callable[[str], None] | None = None) -> Any:
+                 say: Callable[[str], None] | None = None, what: str = "storage") -> Any:
     """The Optuna storage of a spec (``journal:PATH`` or an RDB URL).
 
     Parameters
@@ -51,20 +90,101 @@ def open_storage(spec: str, secret_file: str | None = None, retry: Any = None,
         Backoff of the RDB storage's calls (default :class:`~loop.campaign.retry.RetryPolicy`).
     say : callable, optional
         Receives a line per retry (URLs redacted).
+    what : str
+        Where the spec came from (``storage``, ``--storage``), named when it is refused.
+
+    Raises
+    ------
+    LoopError
+        For a URL with a password, an unreadable journal file, or a database that could not be opened within
+        the retry policy's time.
     """
-    optuna = _optuna()
+    defaults = _DEFAULTS.get() or {}
+    secret_file = secret_file if secret_file is not None else defaults.get("secret_file")
+    retry = retry if retry is not None else defaults.get("retry")
+    say = say if say is not None else defaults.get("say")
     if spec.startswith("journal:"):
-        from pathlib import Path
+        return _open_journal(Path(spec[len("journal:"):]))
+    return _open_rdb(spec, secret_file, retry, say, what)
 
-        path = Path(spec[len("journal:"):])
-        path.parent.mkdir(parents=True, exist_ok=True)
+
+def _journal_fault(path: Path) -> str:
+    """Which line of the journal ``path`` is not a record, and what it holds (for the message)."""
+    try:
+        with open(path, "rb") as fh:
+            lines = fh.readlines()
+    except OSError as exc:
+        return f"unreadable ({exc.strerror})"
+    for n, line in enumerate(lines, start=1):
+        last = n == len(lines)
+        if not line.endswith(b"\n"):
+            if not last:
+                continue
+            return f"line {n} is cut short (no newline)"
         try:
-            from optuna.storages.journal import JournalFileBackend, JournalStorage
+            json.loads(line)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            shown = line[:40].decode("utf-8", "replace").rstrip()
+            return f"line {n} is not a journal record ({shown!r})"
+    return "a line is not a journal record"
 
-            return JournalStorage(JournalFileBackend(str(path)))
-        except ImportError:  # Optuna 3
-            return optuna.storages.JournalStorage(optuna.storages.JournalFileStorage(str(path)))
-    return _open_rdb(spec, secret_file, retry, say)
+
+def _journal_backend() -> type:
+    """Optuna's journal file backend, with a garbage line reported as a :class:`LoopError`."""
+    try:
+        from optuna.storages.journal import JournalFileBackend as Backend
+    except ImportError:  # Optuna 3
+        from optuna.storages import JournalFileStorage as Backend
+
+    class CheckedBackend(Backend):  # type: ignore[misc, valid-type]
+        def read_logs(self, log_number_from: int) -> Iterator[dict[str, Any]]:
+            try:
+                yield from super().read_logs(log_number_from)
+            except ValueError as exc:  # json.JSONDecodeError, or Optuna's 'Invalid log format.'
+                path = Path(self._file_path)
+                raise LoopError(f"storage journal {path}: {_journal_fault(path)}; the file is damaged "
+                                f"({type(exc).__name__}): keep a copy (cp {path} {path}.bak), then delete that "
+                                "line, or restore the file from a backup") from None
+
+    return CheckedBackend
+
+
+def _open_journal(path: Path) -> Any:
+    optuna = _optuna()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        backend = _journal_backend()(str(path))
+    except OSError as exc:
+        raise LoopError(f"storage journal {path}: cannot open it ({exc.strerror or exc}); check the folder exists "
+                        "and is writable") from None
+    try:
+        storage = optuna.storages.JournalStorage(backend)
+        _check_last_line(path)
+    except OSError as exc:
+        raise LoopError(f"storage journal {path}: cannot read it ({exc.strerror or exc})") from None
+    return storage
+
+
+def _check_last_line(path: Path) -> None:
+    """Refuse a journal whose last complete line is not a record.
+
+    Optuna skips such a line while it is the last one, and fails on it as soon as a record follows: a
+    campaign that appended to it would stop in the middle of a trial. A line without its newline is a
+    record being written by another process, and is left alone.
+    """
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        fh.seek(max(0, size - (1 << 16)))
+        tail = fh.read()
+    lines = tail.split(b"\n")[:-1]  # complete lines (the last may be cut at the front of the window)
+    if not lines or (len(lines) == 1 and size > len(tail)):
+        return
+    try:
+        json.loads(lines[-1])
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise LoopError(f"storage journal {path}: {_journal_fault(path)}; the file is damaged: keep a copy "
+                        f"(cp {path} {path}.bak), then delete that line, or restore the file from a backup"
+                        ) from None
 
 
 def _with_driver(url: str) -> str:
@@ -80,14 +200,26 @@ def _with_driver(url: str) -> str:
     return url
 
 
-def _open_rdb(spec: str, secret_file: str | None, retry: Any, say: Callable[[str], None] | None) -> Any:
+def _connect_timeout(url: str, policy: Any, kwargs: dict) -> dict:
+    """``kwargs`` with ``connect_timeout`` for a PostgreSQL or MySQL driver (one attempt never outlasts the
+    policy's time, nor :data:`CONNECT_TIMEOUT_S`); a URL that sets it keeps its own."""
+    from loop.campaign.secrets import _dialect
+
+    if _dialect(url) not in ("postgresql", "postgres", "mysql", "mariadb") or "connect_timeout=" in url:
+        return kwargs
+    seconds = int(max(2, min(CONNECT_TIMEOUT_S, math.ceil(policy.give_up_s))))  # libpq: at least 2 s
+    return {**kwargs, "connect_args": {**kwargs.get("connect_args", {}), "connect_timeout": seconds}}
+
+
+def _open_rdb(spec: str, secret_file: str | None, retry: Any, say: Callable[[str], None] | None,
+              what: str = "storage") -> Any:
     from sqlalchemy.exc import SQLAlchemyError
 
     from loop.campaign.retry import RetryingStorage, RetryPolicy, call_with_retry, is_permanent, is_transient
     from loop.campaign.secrets import redact, resolve_credentials
 
     optuna = _optuna()
-    creds = resolve_credentials(_with_driver(spec), secret_file)
+    creds = resolve_credentials(_with_driver(spec), secret_file, what)
     policy = retry or RetryPolicy()
     races = [0]
 
@@ -97,12 +229,19 @@ def _open_rdb(spec: str, secret_file: str | None, retry: Any, say: Callable[[str
         races[0] += 1
         return isinstance(exc, SQLAlchemyError) and not is_permanent(exc) and races[0] <= 5
 
+    label = redact(spec, creds.password)  # the URL as the user wrote it (not with the driver put in)
+    t0 = time.monotonic()
     try:
-        rdb = call_with_retry(optuna.storages.RDBStorage, creds.url, engine_kwargs=creds.engine_kwargs(),
-                              policy=policy, what="opening the storage", say=say, transient=opening)
+        rdb = call_with_retry(optuna.storages.RDBStorage, creds.url,
+                              engine_kwargs=_connect_timeout(creds.url, policy, creds.engine_kwargs()),
+                              policy=policy, what=f"opening the storage {label}", say=say, transient=opening)
     except Exception as exc:  # bad URL, missing driver, unreachable server: one line for the user
         text = redact(str(exc).strip().splitlines()[0] if str(exc).strip() else "", creds.password)
-        raise LoopError(f"storage {creds.redacted!r}: cannot open it ({type(exc).__name__}: {text})") from None
+        if is_transient(exc):
+            raise LoopError(f"storage {label!r}: not reachable after {time.monotonic() - t0:.0f} s of retries "
+                            f"({type(exc).__name__}: {text}); start the database or correct the URL, or wait "
+                            f"longer with --retry-for S (now {policy.give_up_s:g})") from None
+        raise LoopError(f"storage {label!r}: cannot open it ({type(exc).__name__}: {text})") from None
     try:
         from optuna.storages._cached_storage import _CachedStorage  # what optuna.create_study puts around an RDB
 

@@ -38,9 +38,13 @@ from typing import Any
 from loop.campaign.config import CampaignConfig
 from loop.campaign.record import ClusterOptions
 from loop.campaign.runner import Campaign
+from loop.defaults import under_runs
 from loop.errors import LoopError
 
-__all__ = ["Worker", "WorkerResult", "run_worker", "wait_for_record"]
+__all__ = ["DEFAULT_WORKDIR", "Worker", "WorkerResult", "run_worker", "wait_for_record"]
+
+#: A worker's folder of campaigns unless ``--workdir`` names one: ``runs/workers`` under the current folder.
+DEFAULT_WORKDIR = under_runs("workers")
 
 
 @dataclass(frozen=True)
@@ -198,7 +202,8 @@ class Worker(Campaign):
                             in_trials[1], calls, seconds, {k: tuple(v) for k, v in stats.items()})
 
 
-def run_worker(name: str, storage_url: str, options: ClusterOptions | None = None, workdir: str | Path = "workers",
+def run_worker(name: str, storage_url: str, options: ClusterOptions | None = None,
+               workdir: str | Path = DEFAULT_WORKDIR,
                log: Callable[[str], None] | None = print, poll_s: float = 5.0, wait_s: float = 600.0) -> WorkerResult:
     """Open the storage, wait for campaign ``name``'s record, and evaluate its trials until it is done.
 
@@ -207,12 +212,14 @@ def run_worker(name: str, storage_url: str, options: ClusterOptions | None = Non
     name : str
         The campaign's name (its studies are ``<name>/r<kk>``).
     storage_url : str
-        The shared RDB storage (a password in it is used, never printed; better: the environment or a file).
+        The shared RDB storage, without a password in any form (refused: give it by ``options.storage_secret``
+        or the environment, :mod:`loop.campaign.secrets`).
     options : ClusterOptions, optional
         ``artifacts`` overrides the store the coordinator published (another mount point, say);
         ``storage_secret`` and ``retry`` as for the coordinator; the staleness timeout is the coordinator's.
     workdir : path
-        This worker's folder of campaigns (run folders under ``<workdir>/<name>/designs``).
+        This worker's folder of campaigns (run folders under ``<workdir>/<name>/designs``; default
+        ``runs/workers``).
     log : callable, optional
     poll_s, wait_s : float
         Sleep while there is nothing to do; how long to wait for the coordinator to publish the campaign.
@@ -220,15 +227,16 @@ def run_worker(name: str, storage_url: str, options: ClusterOptions | None = Non
     from dataclasses import replace
 
     from loop.campaign.record import worker_config
-    from loop.campaign.secrets import redact
+    from loop.campaign.secrets import check_url, redact
     from loop.campaign.storage import open_storage
 
     options = options or ClusterOptions()
     say = log or (lambda _line: None)
     if storage_url.startswith("journal:") or "://" not in storage_url:
-        raise LoopError(f"--storage {storage_url!r}: a worker needs an RDB URL such as "
+        raise LoopError(f"--storage {redact(storage_url)!r}: a worker needs an RDB URL such as "
                         "postgresql://user@host/db (a journal file is for workers of one machine: campaign run)")
-    storage = open_storage(storage_url, options.storage_secret, options.retry, say)
+    check_url(storage_url, "--storage")
+    storage = open_storage(storage_url, options.storage_secret, options.retry, say, what="--storage")
     record = wait_for_record(storage, name, wait_s, poll_s, say)
     published = record.get("options") or {}
     artifacts = options.artifacts or published.get("artifacts")

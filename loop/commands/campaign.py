@@ -6,28 +6,42 @@
                                   [--storage-secret FILE] [--retry-for S]
     gripforge campaign worker NAME --storage URL [--workdir DIR] [--artifacts DIR|s3://BUCKET]
                                   [--storage-secret FILE] [--retry-for S] [--poll S] [--wait S] [--summary FILE]
-    gripforge campaign status NAME [--root DIR] [--json]
-    gripforge campaign report NAME [--root DIR] [--out DIR]
+    gripforge campaign status NAME [--root DIR] [--json] [--storage-secret FILE] [--retry-for S]
+    gripforge campaign report NAME [--root DIR] [--out DIR] [--storage-secret FILE] [--retry-for S]
 
 ``NAME`` is a campaign folder, the campaign's config file, or a campaign name
-under ``--root`` (default ``./campaigns``); for ``worker`` it is the
-campaign's name in the storage. ``run`` starts a campaign or resumes it where
-it stopped (it is the coordinator when the config's storage is an RDB URL
-shared with workers); exit status 0 when every round is done, 3 when a rig
-round waits for its logs. ``worker`` evaluates the trials of a campaign whose
-coordinator runs elsewhere (:mod:`loop.campaign.worker`); exit status 0 when
-the coordinator says done.
+under ``--root`` (default ``runs/`` under the current folder,
+:data:`loop.defaults.RUNS_ROOT`, where a config that names no ``out`` writes);
+for ``worker`` it is the campaign's name in the storage. ``run`` starts a
+campaign or resumes it where it stopped (it is the coordinator when the
+config's storage is an RDB URL shared with workers); exit status 0 when every
+round is done, 3 when a rig round waits for its logs. ``worker`` evaluates
+the trials of a campaign whose coordinator runs elsewhere
+(:mod:`loop.campaign.worker`); exit status 0 when the coordinator says done.
+``status`` and ``report`` only read: they try the storage for ``--retry-for``
+seconds (default :data:`READ_RETRY_S`), saying on stderr what they wait for.
+
+A storage URL never holds a password (user info or a query parameter such as
+``?password=``): ``--storage`` and ``GRIPFORGE_STORAGE`` with one are refused;
+the password comes from ``--storage-secret FILE`` or the environment
+(:mod:`loop.campaign.secrets`). ``--json`` prints valid JSON (a non-finite
+number is ``null``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
+from loop.defaults import RUNS_ROOT, under_runs
 from loop.errors import LoopError
 
-DEFAULT_ROOT = "campaigns"
+#: Where ``status`` and ``report`` look for a campaign given by name (``runs/``).
+DEFAULT_ROOT = str(RUNS_ROOT)
+#: How long the read-only commands try the storage by default (s).
+READ_RETRY_S = 10.0
 
 
 def resolve(name: str, root: str = DEFAULT_ROOT) -> Path:
@@ -43,7 +57,7 @@ def resolve(name: str, root: str = DEFAULT_ROOT) -> Path:
     if (q / "campaign.json").is_file():
         return q
     raise LoopError(f"campaign {name!r}: no campaign folder {q} (nor {p}); give the campaign folder, its config "
-                    "file, or --root DIR")
+                    f"file, or --root DIR (default {DEFAULT_ROOT}/ under the current folder)")
 
 
 def _options(args: argparse.Namespace, **extra: object) -> object:
@@ -57,6 +71,10 @@ def _options(args: argparse.Namespace, **extra: object) -> object:
         os.environ[ENV_PASSWORD_FILE] = str(Path(args.storage_secret).expanduser().resolve())
     if args.retry_for < 0:
         raise LoopError(f"--retry-for {args.retry_for}: give seconds >= 0 (how long storage calls are retried)")
+    if args.artifacts and "://" in args.artifacts:  # published to workers and printed: no keys in it
+        from loop.campaign.secrets import check_url
+
+        check_url(args.artifacts, "--artifacts")
     return ClusterOptions(artifacts=args.artifacts, storage_secret=args.storage_secret,
                           retry=RetryPolicy(give_up_s=args.retry_for), **extra)
 
@@ -84,11 +102,13 @@ def cmd_worker(args: argparse.Namespace) -> int:
     import os
     import signal
 
+    from loop.campaign.secrets import check_url
     from loop.campaign.worker import run_worker
 
     url = args.storage or os.environ.get("GRIPFORGE_STORAGE")
     if not url:
         raise LoopError("campaign worker needs --storage URL (or GRIPFORGE_STORAGE), the coordinator's RDB storage")
+    check_url(url, "--storage" if args.storage else "GRIPFORGE_STORAGE")  # shows in ps, logs and the summary
     if args.poll <= 0 or args.wait < 0:
         raise LoopError("--poll takes seconds > 0, --wait seconds >= 0")
 
@@ -99,9 +119,9 @@ def cmd_worker(args: argparse.Namespace) -> int:
     result = run_worker(args.name, url, _options(args), args.workdir, log=None if args.quiet else print,
                         poll_s=args.poll, wait_s=args.wait)
     if args.summary:
-        from fem.io import atomic_write_json
+        from fem.io import atomic_write_json, json_safe
 
-        atomic_write_json(Path(args.summary), result.as_dict())
+        atomic_write_json(Path(args.summary), json_safe(result.as_dict()))
     per = (f"{1000 * result.trial_storage_s / result.trials:.0f} ms and "
            f"{result.trial_storage_calls / result.trials:.0f} call(s) per trial") if result.trials else "no trial"
     print(f"worker: {result.trials} trial(s) in {result.seconds:.1f} s; storage round trips {per}; "
@@ -109,17 +129,45 @@ def cmd_worker(args: argparse.Namespace) -> int:
     return 0
 
 
-def _fmt(v: float | None) -> str:
-    return "-" if v is None else f"{v:.4g}"
+def _read_only(args: argparse.Namespace, command: str) -> object:
+    """The storage settings of ``status``/``report``: ``--retry-for`` seconds, progress on stderr."""
+    from loop.campaign.retry import RetryPolicy
+    from loop.campaign.storage import storage_defaults
+
+    if args.retry_for < 0:
+        raise LoopError(f"--retry-for {args.retry_for}: give seconds >= 0 (how long the storage is tried)")
+    told = [False]
+
+    def say(line: str) -> None:
+        if not told[0]:
+            told[0] = True
+            print(f"gripforge campaign {command}: waiting for the campaign's storage (trying for up to "
+                  f"{args.retry_for:g} s; --retry-for S to change)", file=sys.stderr, flush=True)
+        print(f"  {line}", file=sys.stderr, flush=True)
+
+    policy = RetryPolicy(max_s=max(1.0, min(30.0, args.retry_for / 4)), give_up_s=args.retry_for)
+    secret = str(Path(args.storage_secret).expanduser()) if args.storage_secret else None
+    return storage_defaults(secret_file=secret, retry=policy, say=say)
+
+
+def json_text(value: object) -> str:
+    """``value`` as valid JSON (indent 2): a non-finite number becomes ``null``."""
+    from fem.io import json_safe
+
+    return json.dumps(json_safe(value), indent=2, allow_nan=False)
 
 
 def cmd_status(args: argparse.Namespace) -> int:
     from loop.campaign.report import campaign_status
     from loop.campaign.runner import campaign_folder
+    from loop.campaign.secrets import redact
 
-    status = campaign_status(campaign_folder(resolve(args.name, args.root)))
+    paths = campaign_folder(resolve(args.name, args.root))
+    with _read_only(args, "status"):
+        status = campaign_status(paths)
+    status["storage"] = redact(str(status.get("storage")))
     if args.json:
-        print(json.dumps(status, indent=2))
+        print(json_text(status))
         return 0
     print(f"campaign {status['name']} ({status['mode'].replace('_', ' ')}): {status['rounds_done']}/"
           f"{status['rounds_planned']} round(s) done; surrogate {status['surrogate_current'] or 'none'}; "
@@ -145,7 +193,16 @@ def cmd_report(args: argparse.Namespace) -> int:
     from loop.campaign.report import write_report
     from loop.campaign.runner import campaign_folder
 
-    status = write_report(campaign_folder(resolve(args.name, args.root)), args.out)
+    paths = campaign_folder(resolve(args.name, args.root))
+    folder = Path(args.out) if args.out else paths.report
+    fresh = not folder.exists()
+    try:
+        with _read_only(args, "report"):
+            status = write_report(paths, args.out)
+    except BaseException:
+        if fresh and folder.is_dir() and not any(folder.iterdir()):  # no empty report folder left behind
+            folder.rmdir()
+        raise
     files = status["files"]
     print(f"report of campaign {status['name']}: {len(status['tested'])} tested design(s) -> "
           f"{Path(files['json']).parent}")
@@ -155,6 +212,12 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fmt(v: float | None) -> str:
+    import math
+
+    return "-" if v is None or not math.isfinite(v) else f"{v:.4g}"
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``campaign`` with its sub-commands ``run``, ``worker``, ``status`` and ``report``."""
     p = subparsers.add_parser("campaign", help="closed-loop design campaigns (Optuna, surrogate, lab rounds)",
@@ -162,17 +225,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                           "with lab rounds; stop and resume at any point.")
     sub = p.add_subparsers(dest="campaign_command", required=True)
 
+    def secret(q: argparse.ArgumentParser) -> None:
+        q.add_argument("--storage-secret", metavar="FILE",
+                       help="file whose first line is the database password (chmod 600); or GRIPFORGE_DB_PASSWORD, "
+                            "PGPASSWORD, ~/.pgpass (a storage URL never holds the password)")
+
     def shared(q: argparse.ArgumentParser) -> None:
         q.add_argument("--artifacts", metavar="DIR|s3://BUCKET",
                        help="artifact store of run folders and surrogate versions (run: default <campaign>/artifacts "
                             "for an RDB storage; worker: default the one the coordinator published)")
-        q.add_argument("--storage-secret", metavar="FILE",
-                       help="file whose first line is the database password (chmod 600); or GRIPFORGE_DB_PASSWORD, "
-                            "PGPASSWORD, ~/.pgpass")
+        secret(q)
         q.add_argument("--retry-for", type=float, default=600.0, metavar="S",
                        help="retry storage calls with backoff for this long when the database is away (default 600)")
 
-    r = sub.add_parser("run", help="start or resume a campaign (the coordinator of its workers)")
+    r = sub.add_parser("run", help="start or resume a campaign (the coordinator of its workers)",
+                       description="Start or resume a campaign. It is written to <out>/<name>: out as the config "
+                                   f"gives it (relative to the config file), else {DEFAULT_ROOT}/ under the current "
+                                   "folder, where campaign status and report find it by name.")
     r.add_argument("config", metavar="CONFIG", help="campaign config (TOML)")
     r.add_argument("--quiet", action="store_true", help="print only the report's location")
     r.add_argument("--poll", type=float, default=2.0, metavar="S", help="sleep while workers run trials (default 2)")
@@ -186,9 +255,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                    "folders to the artifact store, tell; until the coordinator says done.")
     w.add_argument("name", metavar="NAME", help="the campaign's name (as in its config)")
     w.add_argument("--storage", metavar="URL", help="the coordinator's RDB storage, e.g. postgresql://user@host/db "
-                                                    "(default $GRIPFORGE_STORAGE)")
-    w.add_argument("--workdir", default="workers", metavar="DIR",
-                   help="this worker's folder; run folders go to DIR/NAME/designs (default ./workers)")
+                                                    "(default $GRIPFORGE_STORAGE); never with a password in it: "
+                                                    "give that by --storage-secret FILE")
+    w.add_argument("--workdir", default=str(under_runs("workers")), metavar="DIR",
+                   help=f"this worker's folder; run folders go to DIR/NAME/designs (default {under_runs('workers')} "
+                        "under the current folder)")
     w.add_argument("--poll", type=float, default=5.0, metavar="S",
                    help="sleep when there is nothing to ask (default 5)")
     w.add_argument("--wait", type=float, default=600.0, metavar="S",
@@ -202,7 +273,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              ("report", cmd_report, "history plot, Pareto front, the designs tested")):
         s = sub.add_parser(name, help=text)
         s.add_argument("name", metavar="NAME", help="campaign folder, config file, or name under --root")
-        s.add_argument("--root", default=DEFAULT_ROOT, help=f"folder of campaigns (default ./{DEFAULT_ROOT})")
+        s.add_argument("--root", default=DEFAULT_ROOT,
+                       help=f"folder of campaigns (default {DEFAULT_ROOT}/ under the current folder, where campaign "
+                            "run writes a config that names no out)")
+        secret(s)
+        s.add_argument("--retry-for", type=float, default=READ_RETRY_S, metavar="S",
+                       help=f"try the storage this long when the database is away, then fail (default "
+                            f"{READ_RETRY_S:g})")
         if name == "status":
             s.add_argument("--json", action="store_true", help="print one JSON object")
         else:

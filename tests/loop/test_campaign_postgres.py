@@ -60,14 +60,15 @@ def test_passwords_are_redacted_from_urls_and_messages():
     assert redact("postgresql://lab@db.lab/gf") == "postgresql://lab@db.lab/gf"
 
 
-def test_the_password_comes_from_the_url_then_a_secret_file_then_the_environment(tmp_path, monkeypatch):
+def test_the_password_comes_from_a_secret_file_then_the_environment_never_the_url(tmp_path, monkeypatch):
     monkeypatch.delenv(ENV_PASSWORD_FILE, raising=False)
     monkeypatch.setenv(ENV_PASSWORD, "from-env")
     secret = tmp_path / "db.secret"
     secret.write_text("from-file\n")
     secret.chmod(0o600)
-    c = resolve_credentials("postgresql://lab:in%2Furl@db/gf", secret)
-    assert (c.url, c.password, c.source) == ("postgresql://lab@db/gf", "in/url", "url")
+    with pytest.raises(LoopError, match="holds a password") as err:  # issue 17: refused, not used
+        resolve_credentials("postgresql://lab:in%2Furl@db/gf", secret)
+    assert "in%2Furl" not in str(err.value) and "--storage-secret" in str(err.value)
     c = resolve_credentials("postgresql://lab@db/gf", secret)
     assert (c.password, c.source) == ("from-file", "file")
     assert c.engine_kwargs()["connect_args"] == {"password": "from-file"} and "from-file" not in repr(c)
