@@ -33,6 +33,7 @@ from surrogate.errors import SurrogateError
 from surrogate.features import CHANNEL_MODES, FeatureSpec, cascade_occupancy
 from surrogate.resample import CANONICAL_SHAPE, to_canonical
 from surrogate.response import ActuatedSurface, read_response, read_surface, response_scalars
+from surrogate.schema import check_design_id
 
 __all__ = ["DesignRecord", "design_materials", "design_record", "read_design", "read_designs"]
 
@@ -270,9 +271,8 @@ def read_designs(designs_dir: str | Path, design_ids: Iterable[str],
     if on_missing not in ("error", "drop"):
         raise SurrogateError(f"on_missing = {on_missing!r}; choose 'error' or 'drop'")
     ids = sorted(set(design_ids))
-    odd = [i for i in ids if i in ("", ".", "..") or "/" in i or "\\" in i]
-    if odd:
-        raise SurrogateError(f"design_id {odd[:5]} is not a run-folder name (no path separators, not '.' or '..')")
+    for i in ids:
+        check_design_id(i, f"design archive {root}")
     absent = [i for i in ids if not (root / i).is_dir()]
     if absent and on_missing == "error":
         more = f" and {len(absent) - 5} more" if len(absent) > 5 else ""

@@ -43,8 +43,8 @@ import pyarrow.parquet as pq
 from surrogate.errors import SurrogateError
 from surrogate.names import OBJECTS  # the rig's 18.5 mm sphere, 18.5 mm cube, 28.65 mm coin
 
-__all__ = ["LOG_COLUMNS", "OBJECTS", "ROUND_SEPARATORS", "LogRows", "campaign_round", "read_log_store",
-           "rows_from_table"]
+__all__ = ["DESIGN_ID_RULE", "LOG_COLUMNS", "OBJECTS", "ROUND_SEPARATORS", "LogRows", "campaign_round",
+           "check_design_id", "design_id_problem", "read_log_store", "rows_from_table"]
 
 #: Column name -> kind (``str``, ``float``, ``int``, ``bool``), in the lab schema's order.
 LOG_COLUMNS: dict[str, str] = {
@@ -58,6 +58,48 @@ ROUND_SEPARATORS = "/:-"
 NULLABLE = frozenset({"failure_mode"})
 
 _ROUND_SPLIT = re.compile("[" + re.escape(ROUND_SEPARATORS) + "]")
+
+#: What a design id is, as the error messages say it.
+DESIGN_ID_RULE = ("a design id is the name of its run folder, never a path: letters, digits and . _ - "
+                  "(starting with a letter or digit, at most 128 characters)")
+_DESIGN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+
+def design_id_problem(design_id: object) -> str | None:
+    """Why ``design_id`` is not a design id, or None when it is one.
+
+    A design id names a run folder inside a design archive (``archive / design_id``), so it is a
+    single portable file name: letters, digits, ``.``, ``_`` and ``-``, starting with a letter or
+    digit (so never ``.`` or ``..``), at most 128 characters. Path separators (``/``, ``\\``), drive
+    colons (``:``), spaces and anything else are refused: an id that is a path could reach a folder
+    outside the archive. This is the one rule; every command that takes or reads a design id
+    (``lab plan``, ``emulate``, ``import``, ``report``, ``respond``, the surrogate's dataset) applies it.
+    """
+    if not isinstance(design_id, str):
+        return f"{design_id!r} is not text; {DESIGN_ID_RULE}"
+    if not _DESIGN_ID.fullmatch(design_id):
+        return f"{design_id!r} is not a design id; {DESIGN_ID_RULE}"
+    return None
+
+
+def check_design_id(design_id: object, where: str = "design_id",
+                    error: type[Exception] = SurrogateError) -> str:
+    """Return ``design_id`` when it is a design id (:func:`design_id_problem`), else raise ``error``.
+
+    Parameters
+    ----------
+    design_id : object
+        The id to check.
+    where : str
+        What holds it, for the message (an option, a file and row).
+    error : exception type
+        What to raise (the calling layer's user error: :class:`SurrogateError` here,
+        :class:`loop.errors.LoopError` in the lab).
+    """
+    problem = design_id_problem(design_id)
+    if problem is not None:
+        raise error(f"{where}: {problem}")
+    return design_id  # type: ignore[return-value]
 
 
 def campaign_round(plan_id: str) -> str:
@@ -120,7 +162,11 @@ def _check_values(cols: dict[str, np.ndarray], where: str) -> None:
                                  f"(first at row {i}: {cols[name][i]!r}); {need}")
 
     bad("object", ~np.isin(cols["object"], OBJECTS), f"objects must be one of {list(OBJECTS)}")
-    bad("design_id", cols["design_id"] == "", "every grasp needs the run-folder name of its design")
+    ids = cols["design_id"]
+    if ids.size:
+        uniq, inverse = np.unique(ids, return_inverse=True)
+        odd = np.array([design_id_problem(str(u)) is not None for u in uniq], dtype=bool)
+        bad("design_id", odd[inverse.ravel()], DESIGN_ID_RULE)
     for name in ("dx_mm", "dy_mm", "tx_deg", "ty_deg"):
         bad(name, ~np.isfinite(cols[name]), "poses must be finite numbers")
     bad("force_N", ~(np.isfinite(cols["force_N"]) & (cols["force_N"] >= 0)),

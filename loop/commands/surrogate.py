@@ -12,8 +12,11 @@
                                 [--objects sphere,cube,coin] [--cycle 0] [--vacuum-kPa KPA] [--workers N]
                                 [--json]
 
-Errors a user can cause (a path, a log file, a parameter) print one line on
-stderr and exit with status 2.
+The registry defaults to ``runs/surrogates`` (:mod:`loop.defaults`; a registry at
+``./surrogates``, the default of earlier versions, is still used when ``runs/surrogates``
+does not exist, with a line saying so). Errors a user can cause (a path, a log file, a
+parameter, a folder that cannot be written) print one line on stderr and exit with
+status 2; ``--json`` output is always valid JSON (a non-finite number is ``null``).
 """
 
 from __future__ import annotations
@@ -21,8 +24,32 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
-DEFAULT_REGISTRY = "surrogates"
+from loop.defaults import under_runs
+
+#: Where the registry goes when ``--registry`` is not given.
+DEFAULT_REGISTRY = under_runs("surrogates")
+#: The default of earlier versions, still read when :data:`DEFAULT_REGISTRY` does not exist.
+LEGACY_REGISTRY = Path("surrogates")
+
+
+def _registry(args: argparse.Namespace) -> Path:
+    """``--registry``, or the default: ``runs/surrogates``, or an existing ``./surrogates`` of earlier versions."""
+    if args.registry is not None:
+        return Path(args.registry)
+    if not DEFAULT_REGISTRY.exists() and LEGACY_REGISTRY.is_dir():
+        print(f"registry: using ./{LEGACY_REGISTRY} (the default of earlier versions; the default is now "
+              f"{DEFAULT_REGISTRY}: move it there, or pass --registry)", file=sys.stderr)
+        return LEGACY_REGISTRY
+    return DEFAULT_REGISTRY
+
+
+def _print_json(out: dict) -> None:
+    """One JSON object on stdout, always valid JSON: NaN and infinities become null."""
+    from fem.io import json_safe
+
+    print(json.dumps(json_safe(out), indent=2, allow_nan=False, default=str))
 
 
 def _params(text: str | None) -> dict:
@@ -57,11 +84,20 @@ def cmd_retrain(args: argparse.Namespace) -> int:
         written = ensure_responses(run_folders([args.designs]))
         if written:
             print(f"actuated response written for {written} design(s)")
-    out = retrain(args.logs, args.designs, args.registry, kind=args.model, params=_params(args.params),
-                  n_folds=args.folds, seed=args.seed, split=args.split, metric=args.metric, min_gain=args.min_gain,
-                  force_promote=args.promote, report_dir=args.report, response=args.response)
+    from loop.lab.outputs import created_folders, remove_if_empty
+
+    registry = _registry(args)
+    created = created_folders(registry, *([Path(args.report)] if args.report else []))
+    try:
+        out = retrain(args.logs, args.designs, registry, kind=args.model, params=_params(args.params),
+                      n_folds=args.folds, seed=args.seed, split=args.split, metric=args.metric,
+                      min_gain=args.min_gain, force_promote=args.promote, report_dir=args.report,
+                      response=args.response)
+    except BaseException:
+        remove_if_empty(created)  # a failed first retrain leaves no empty registry behind
+        raise
     if args.json:
-        print(json.dumps(out, indent=2))
+        _print_json(out)
         return 0
     d = out["dataset"]
     print(f"data: {d['rows']} grasps of {d['designs']} designs, fingerprint {d['fingerprint'][:12]}")
@@ -76,9 +112,9 @@ def cmd_retrain(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from surrogate.workflow import evaluate
 
-    out = evaluate(args.registry, args.logs or (), args.designs, args.version, args.report)
+    out = evaluate(_registry(args), args.logs or (), args.designs, args.version, args.report)
     if args.json:
-        print(json.dumps(out, indent=2))
+        _print_json(out)
         return 0
     d = out["dataset"]
     print(f"{out['version']} on {d['rows']} grasps of {d['designs']} designs:")
@@ -95,10 +131,10 @@ def cmd_predict(args: argparse.Namespace) -> int:
     objects = [o.strip() for o in args.objects.split(",") if o.strip()]
     if args.workers is not None and args.workers < 1:
         raise SurrogateError(f"--workers {args.workers}: give at least 1")
-    out = predict_designs(args.run_dirs, args.registry, args.version, objects, args.cycle, args.vacuum_kPa,
+    out = predict_designs(args.run_dirs, _registry(args), args.version, objects, args.cycle, args.vacuum_kPa,
                           workers=args.workers)
     if args.json:
-        print(json.dumps(out, indent=2))
+        _print_json(out)
         return 0
     print(f"model {out['version']} ({out['kind']}), centre pose, cycle {out['cycle']}, "
           f"vacuum {out['vacuum_kPa']:g} kPa")
@@ -109,15 +145,21 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 
 def _guarded(func):
-    """Run a command; a :class:`~surrogate.errors.SurrogateError` becomes one line on stderr and status 2."""
+    """Run a command; a :class:`~surrogate.errors.SurrogateError`, or an :class:`OSError` (a folder that cannot
+    be read or written, a full disk), becomes one line on stderr and status 2."""
 
     def run(args: argparse.Namespace) -> int:
+        from loop.lab.outputs import os_reason
         from surrogate.errors import SurrogateError
 
         try:
             return func(args)
         except SurrogateError as exc:
             print(f"gripforge surrogate {args.surrogate_command}: error: {exc}", file=sys.stderr)
+            return 2
+        except OSError as exc:
+            print(f"gripforge surrogate {args.surrogate_command}: error: {os_reason(exc)}; free space or choose "
+                  "a writable --registry/--report", file=sys.stderr)
             return 2
 
     run.__doc__ = func.__doc__
@@ -128,13 +170,15 @@ def register(subparsers) -> None:
     """Add ``surrogate`` with its ``retrain``, ``evaluate`` and ``predict`` sub-commands."""
     from surrogate.names import DEFAULT_KIND, METRICS, MODEL_KINDS, OBJECTS, SPLITS
 
-    p = subparsers.add_parser("surrogate", help="learn grip force from simulated designs and grasp logs")
+    p = subparsers.add_parser("surrogate", help="learn grip force from simulated designs and grasp logs",
+                              description="Learn grip force from simulated designs and grasp logs. The model "
+                                          f"registry is {DEFAULT_REGISTRY} unless --registry names another.")
     sub = p.add_subparsers(dest="surrogate_command", required=True)
 
     r = sub.add_parser("retrain", help="train on all logs so far plus new ones; promote when better")
     r.add_argument("--logs", nargs="+", default=[], metavar="DIR", help="new log-store folder(s) (*.parquet)")
     r.add_argument("--designs", help="design archive: folder of run folders (default: the registry's)")
-    r.add_argument("--registry", default=DEFAULT_REGISTRY, help=f"registry folder (default {DEFAULT_REGISTRY})")
+    r.add_argument("--registry", help=f"registry folder (default {DEFAULT_REGISTRY})")
     r.add_argument("--model", default=DEFAULT_KIND, choices=sorted(MODEL_KINDS), help="model kind")
     r.add_argument("--params", help="model parameters as a JSON object, e.g. '{\"n_members\": 5}'")
     r.add_argument("--folds", type=int, default=5, help="design-grouped folds (default 5)")
@@ -154,7 +198,7 @@ def register(subparsers) -> None:
     e = sub.add_parser("evaluate", help="score a stored model on logged grasps")
     e.add_argument("--logs", nargs="+", metavar="DIR", help="log-store folder(s) (default: the registry's)")
     e.add_argument("--designs", help="design archive (default: the registry's)")
-    e.add_argument("--registry", default=DEFAULT_REGISTRY)
+    e.add_argument("--registry", help=f"registry folder (default {DEFAULT_REGISTRY})")
     e.add_argument("--version", help="model version (default: current)")
     e.add_argument("--report", help="report folder (default <registry>/reports/<version>-evaluate-<data>)")
     e.add_argument("--json", action="store_true")
@@ -162,7 +206,7 @@ def register(subparsers) -> None:
 
     q = sub.add_parser("predict", help="predicted retention force of run folders at the centre pose")
     q.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folder(s) written by gripforge optimize")
-    q.add_argument("--registry", default=DEFAULT_REGISTRY)
+    q.add_argument("--registry", help=f"registry folder (default {DEFAULT_REGISTRY})")
     q.add_argument("--version", help="model version (default: current)")
     q.add_argument("--objects", default=",".join(OBJECTS), help="comma-separated objects (default all)")
     q.add_argument("--cycle", type=int, default=0, help="gripper cycle count (default 0: fresh)")

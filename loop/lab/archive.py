@@ -9,12 +9,15 @@ A design id is the name of its run folder (``fem.run_folder``). The lab reads
 * ``result.json`` (optional): metrics with units (``strain_energy_mJ``, ``output_displacement_mm``, ...);
 * ``genome.json`` (optional): the CPPN genome that seeded the design.
 
-A folder holding ``config.json`` and ``design.npz`` is a design; other folders are ignored.
+A folder holding ``config.json`` and ``design.npz`` whose name is a design id (letters, digits and
+``. _ -``: :func:`surrogate.schema.design_id_problem`) is a design; other folders are ignored, so the
+archive may share ``runs/`` with log stores, reports and plans.
 """
 
 from __future__ import annotations
 
 import json
+import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -24,8 +27,9 @@ from typing import Any
 import numpy as np
 
 from loop.errors import LoopError
+from surrogate.schema import check_design_id, design_id_problem
 
-__all__ = ["ArchivedDesign", "DesignArchive"]
+__all__ = ["ArchivedDesign", "DesignArchive", "load_run_folder"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,7 +79,7 @@ class ArchivedDesign:
 def _read_json(path: Path, what: str) -> Any:
     try:
         return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise LoopError(f"{path}: cannot read the {what} ({exc}); rerun the design or remove the folder") from None
 
 
@@ -94,39 +98,72 @@ class DesignArchive:
             raise LoopError(f"--designs {self.root}: no such folder; give the folder that holds the run folders")
 
     def ids(self) -> list[str]:
-        """Design ids (folder names holding ``config.json`` and ``design.npz``), sorted."""
-        return sorted(p.name for p in self.root.iterdir()
-                      if p.is_dir() and (p / "config.json").is_file() and (p / "design.npz").is_file())
+        """Design ids (folder names holding ``config.json`` and ``design.npz``), sorted.
 
-    def __contains__(self, design_id: str) -> bool:
-        p = self.root / design_id
-        return (p / "config.json").is_file() and (p / "design.npz").is_file()
+        Other folders (a log store, a report, a campaign folder under the same ``runs/``) and folders whose
+        names are not design ids (:func:`surrogate.schema.design_id_problem`) are not designs and are skipped.
+        """
+        try:
+            entries = list(self.root.iterdir())
+        except OSError as exc:
+            raise LoopError(f"--designs {self.root}: cannot list the folder ({exc.strerror or exc})") from None
+        return sorted(p.name for p in entries
+                      if design_id_problem(p.name) is None and _is_run_folder(p))
+
+    def __contains__(self, design_id: object) -> bool:
+        return design_id_problem(design_id) is None and _is_run_folder(self.root / str(design_id))
 
     def __iter__(self) -> Iterator[str]:
         return iter(self.ids())
 
     def load(self, design_id: str) -> ArchivedDesign:
-        """Read one design; a missing or malformed folder is a :class:`LoopError` naming the file."""
+        """Read one design; a bad id, or a missing or malformed folder, is a :class:`LoopError` naming it.
+
+        ``design_id`` is a name (:func:`surrogate.schema.check_design_id`), never a path: an id such as
+        ``d1/../../elsewhere`` is refused before anything is read.
+        """
+        check_design_id(design_id, f"design archive {self.root}", LoopError)
         path = self.root / design_id
         if design_id not in self:
             known = self.ids()
             more = " ..." if len(known) > 8 else ""
             raise LoopError(f"design {design_id!r}: no run folder {path} with config.json and design.npz "
                             f"(the archive {self.root} has {len(known)}: {known[:8]}{more})")
-        config = _read_json(path / "config.json", "run config")
-        if not isinstance(config, dict) or not isinstance(config.get("scene"), dict):
-            raise LoopError(f"{path / 'config.json'}: no 'scene' table; write the run folder with fem.run_folder")
-        scene_dict = config["scene"]
-        try:
-            with np.load(path / "design.npz") as data:
-                arrays = {k: np.array(data[k]) for k in data.files if k in ("material_map", "r", "materials")}
-        except (OSError, ValueError) as exc:
-            raise LoopError(f"{path / 'design.npz'}: not a readable .npz ({exc})") from None
-        material_map = _material_map(arrays, path)
-        metrics = _read_json(path / "result.json", "result") if (path / "result.json").is_file() else {}
-        genome = _read_json(path / "genome.json", "genome") if (path / "genome.json").is_file() else None
-        return ArchivedDesign(design_id, path, scene_dict, material_map, metrics if isinstance(metrics, dict) else {},
-                              genome)
+        return load_run_folder(path)
+
+
+def _is_run_folder(path: Path) -> bool:
+    try:
+        return path.is_dir() and (path / "config.json").is_file() and (path / "design.npz").is_file()
+    except OSError:
+        return False
+
+
+def load_run_folder(path: str | Path) -> ArchivedDesign:
+    """Read the design of one run folder given by its path (its id is the folder's name).
+
+    For a folder the user names directly (``gripforge lab respond RUN_DIR``); ids read from plans
+    and logs go through :meth:`DesignArchive.load`, which checks them first.
+    """
+    path = Path(path)
+    if not _is_run_folder(path):
+        raise LoopError(f"{path}: not a run folder (needs config.json and design.npz); "
+                        "give a folder written by gripforge optimize")
+    config = _read_json(path / "config.json", "run config")
+    if not isinstance(config, dict) or not isinstance(config.get("scene"), dict):
+        raise LoopError(f"{path / 'config.json'}: no 'scene' table; write the run folder with fem.run_folder")
+    scene_dict = config["scene"]
+    try:
+        with np.load(path / "design.npz", allow_pickle=False) as data:
+            arrays = {k: np.array(data[k]) for k in data.files if k in ("material_map", "r", "materials")}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise LoopError(f"{path / 'design.npz'}: not a readable .npz ({exc}); rerun the design or remove the "
+                        "folder") from None
+    material_map = _material_map(arrays, path)
+    metrics = _read_json(path / "result.json", "result") if (path / "result.json").is_file() else {}
+    genome = _read_json(path / "genome.json", "genome") if (path / "genome.json").is_file() else None
+    return ArchivedDesign(path.name, path, scene_dict, material_map, metrics if isinstance(metrics, dict) else {},
+                          genome)
 
 
 def _material_map(arrays: dict[str, np.ndarray], path: Path) -> np.ndarray:

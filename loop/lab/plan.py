@@ -49,6 +49,8 @@ import csv
 import hashlib
 import io
 import json
+import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,9 +58,10 @@ from typing import Any
 
 from loop.errors import LoopError
 from loop.lab.schema import ID_PATTERN, LIMITS, OBJECTS
+from surrogate.schema import check_design_id
 
-__all__ = ["PAPER_POSES", "PLAN_COLUMNS", "ROTATIONS_DEG", "TRANSLATIONS_MM", "Pose", "build_plan", "read_plan",
-           "select_poses", "write_plan"]
+__all__ = ["PAPER_POSES", "PLAN_COLUMNS", "ROTATIONS_DEG", "TRANSLATIONS_MM", "Pose", "build_plan",
+           "plan_file_name", "read_plan", "select_poses", "write_plan"]
 
 TRANSLATIONS_MM = (0.0, 2.5, 5.0, 7.5, 10.0)
 ROTATIONS_DEG = (0.0, 15.0, 30.0, 45.0)
@@ -163,8 +166,7 @@ def build_plan(design_ids: Sequence[str], objects: Sequence[str] = ("sphere", "c
     if not design_ids:
         raise LoopError("DESIGNS: give at least one design id")
     for d in design_ids:
-        if not ID_PATTERN.fullmatch(d):
-            raise LoopError(f"design id {d!r}: use letters, digits and . _ : / - (the run-folder name)")
+        check_design_id(d, "DESIGNS", LoopError)
     if len(set(design_ids)) != len(design_ids):
         raise LoopError(f"DESIGNS: {design_ids} lists a design twice; each design is one gripper")
     objects = [str(o) for o in objects]
@@ -217,6 +219,15 @@ def build_plan(design_ids: Sequence[str], objects: Sequence[str] = ("sphere", "c
     return rows
 
 
+def plan_file_name(plan_id: str, suffix: str = ".csv") -> str:
+    """A file name for a plan: its id with every character but letters, digits and ``. _ -`` as ``_``.
+
+    A plan id may hold the campaign round (``r03/sphere``); the file name is always one name, never a path.
+    """
+    name = re.sub(r"[^A-Za-z0-9._-]", "_", plan_id).lstrip(".") or "plan"
+    return name + suffix
+
+
 def write_plan(path: str | Path, rows: Sequence[dict[str, Any]]) -> Path:
     """Write a plan atomically: JSON lines for ``.jsonl``, CSV otherwise."""
     from fem.io import atomic_write_text
@@ -245,7 +256,11 @@ def read_plan(path: str | Path) -> list[dict[str, Any]]:
     path = Path(path)
     if not path.is_file():
         raise LoopError(f"plan {path}: no such file; write one with gripforge lab plan")
-    text = path.read_text(encoding="utf-8-sig")
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LoopError(f"plan {path}: cannot read it as UTF-8 text ({exc}); give a plan written by "
+                        "gripforge lab plan") from None
     if path.suffix.lower() in (".jsonl", ".ndjson"):
         try:
             raw = [json.loads(line) for line in text.splitlines() if line.strip()]
@@ -255,6 +270,8 @@ def read_plan(path: str | Path) -> list[dict[str, Any]]:
         raw = list(csv.DictReader(io.StringIO(text)))
     rows = []
     for n, r in enumerate(raw, start=1):
+        if not isinstance(r, dict):
+            raise LoopError(f"plan {path} row {n}: not an object of the plan columns {list(PLAN_COLUMNS)}")
         missing = [c for c in PLAN_COLUMNS if c not in r or r[c] is None]
         if missing:
             raise LoopError(f"plan {path} row {n}: missing {missing}; a plan row needs {list(PLAN_COLUMNS)}")
@@ -263,8 +280,14 @@ def read_plan(path: str | Path) -> list[dict[str, Any]]:
             v = r[c]
             try:
                 row[c] = _PLAN_KINDS[c](float(v) if _PLAN_KINDS[c] is int else v) if c in _PLAN_KINDS else str(v)
-            except (TypeError, ValueError):
-                raise LoopError(f"plan {path} row {n}: {c} = {v!r} is not a number") from None
+            except (TypeError, ValueError, OverflowError):
+                raise LoopError(f"plan {path} row {n}: {c} = {v!r} is not a finite number") from None
+            if isinstance(row[c], float) and not math.isfinite(row[c]):
+                raise LoopError(f"plan {path} row {n}: {c} = {v!r} is not a finite number")
+        check_design_id(row["design_id"], f"plan {path} row {n}: design_id", LoopError)
+        if not ID_PATTERN.fullmatch(row["plan_id"]):
+            raise LoopError(f"plan {path} row {n}: plan_id {row['plan_id']!r} is not an id; use letters, digits "
+                            "and . _ : / -")
         if row["object"] not in OBJECTS:
             raise LoopError(f"plan {path} row {n}: object {row['object']!r} is not one of {sorted(OBJECTS)}")
         if row["phase"] not in PHASES:

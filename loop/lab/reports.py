@@ -25,6 +25,9 @@ from __future__ import annotations
 
 import io
 import math
+import os
+import shutil
+import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +37,9 @@ import numpy as np
 import pyarrow as pa
 
 from loop.errors import LoopError
+from loop.lab.outputs import created_folders, writing
 from loop.lab.plan import PAPER_POSES, ROTATIONS_DEG, TRANSLATIONS_MM
+from surrogate.schema import check_design_id
 
 __all__ = ["LinearFit", "block_means", "fit_force", "pose_table", "write_reports"]
 
@@ -225,29 +230,62 @@ def write_reports(table: pa.Table, out_dir: str | Path, metrics: dict[str, tuple
         Start cycle of the durability retest.
     fit_object : str
         Object of the Fig. 4c fit (the paper: the sphere).
-    """
-    from fem.io import atomic_write_json
 
+    Notes
+    -----
+    Everything is written into a temporary folder beside ``out_dir`` and then moved in (``report.json``
+    last), so a failed report (a full disk, a read-only folder: one :class:`LoopError` line) leaves
+    ``out_dir`` as it was, and creates no empty folder. Every design id of the logs must be a design id
+    (a file name: :func:`surrogate.schema.check_design_id`), since it names a figure.
+    """
     if table.num_rows == 0:
         raise LoopError("reports: the logs hold no rows; import or emulate grasps first")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise LoopError(f"--out {out}: exists and is not a folder; choose a folder for the report")
+    created = created_folders(out)
+    with writing(out, "--out", created):
+        out.parent.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+        try:
+            summary = _write_into(stage, out, table, metrics, objects, durability_cycles, fit_object)
+            out.mkdir(exist_ok=True)
+            names = sorted(p.name for p in stage.iterdir())
+            for name in [n for n in names if n != "report.json"] + ["report.json"]:  # report.json last: complete
+                os.replace(stage / name, out / name)
+        finally:
+            shutil.rmtree(stage, ignore_errors=True)
+    return summary
+
+
+def _write_into(stage: Path, out: Path, table: pa.Table, metrics: dict[str, tuple[float, float]] | None,
+                objects: Iterable[str] | None, durability_cycles: int, fit_object: str) -> dict[str, Any]:
+    """Write the figures and ``report.json`` into ``stage``; the summary names them as they will be in ``out``."""
+    from fem.io import atomic_write_json
+
     blocks = pose_table(table, durability_cycles)
     designs = sorted({d for d, _ in blocks})
+    for d in designs:
+        check_design_id(d, "report: design_id of the logs", LoopError)
     objs = list(objects) if objects is not None else sorted({o for _, o in blocks})
     summary: dict[str, Any] = {"designs": designs, "objects": objs, "figures": [], "per_design": {}}
+
+    def figure(path: Path) -> str:
+        return str(out / path.name)
+
     vectors = {k: paper_pose_vector(b) for k, b in blocks.items()}
     for obj in objs:
         mat = np.column_stack([vectors.get((d, obj), np.full(41, np.nan)) for d in designs])
-        summary["figures"].append(str(_heatmap(obj, designs, mat, out / f"heatmap_{obj}.png")))
+        summary["figures"].append(figure(_heatmap(obj, designs, mat, stage / f"heatmap_{obj}.png")))
         fresh = [blocks[(d, obj)].fresh_N if (d, obj) in blocks else math.nan for d in designs]
         retest = [blocks[(d, obj)].retest_N if (d, obj) in blocks else math.nan for d in designs]
         if any(math.isfinite(v) for v in retest):
-            summary["figures"].append(str(_durability(obj, designs, fresh, retest, out / f"durability_{obj}.png")))
+            summary["figures"].append(figure(_durability(obj, designs, fresh, retest,
+                                                         stage / f"durability_{obj}.png")))
     for d in designs:
         per_obj = {o: vectors[(d, o)] for o in objs if (d, o) in vectors}
         if per_obj:
-            summary["figures"].append(str(_pose_grids(d, per_obj, out / f"poses_{d}.png")))
+            summary["figures"].append(figure(_pose_grids(d, per_obj, stage / f"poses_{d}.png")))
         summary["per_design"][d] = {
             o: {"fresh_centre_N": _num(blocks[(d, o)].fresh_N), "retest_centre_N": _num(blocks[(d, o)].retest_N),
                 "best_pose_N": _num(np.nanmax(vectors[(d, o)]) if np.isfinite(vectors[(d, o)]).any() else math.nan),
@@ -256,10 +294,10 @@ def write_reports(table: pa.Table, out_dir: str | Path, metrics: dict[str, tuple
     if metrics is not None:
         force = {d: blocks[(d, fit_object)].fresh_N for d in designs if (d, fit_object) in blocks}
         fit = fit_force(force, metrics)
-        summary["figures"].append(str(_scatter(fit_object, fit, out / f"force_vs_simulation_{fit_object}.png")))
-        summary["fit"] = {"object": fit_object, "beta": list(fit.beta), "r2": _num(fit.r2), "n": fit.n,
+        summary["figures"].append(figure(_scatter(fit_object, fit, stage / f"force_vs_simulation_{fit_object}.png")))
+        summary["fit"] = {"object": fit_object, "beta": [_num(b) for b in fit.beta], "r2": _num(fit.r2), "n": fit.n,
                           "designs": list(fit.design_ids), "paper_r2": 0.192}
-    atomic_write_json(out / "report.json", summary)
+    atomic_write_json(stage / "report.json", summary)
     return summary
 
 

@@ -35,7 +35,8 @@ import numpy as np
 
 from fem.io import atomic_save_npz, atomic_write_json
 from loop.errors import LoopError
-from loop.lab.archive import ArchivedDesign, DesignArchive
+from loop.lab.archive import ArchivedDesign, load_run_folder
+from loop.lab.outputs import writing
 from loop.lab.virtual_config import VirtualLabConfig
 from surrogate.response import RESPONSE_FILE, RESPONSE_VERSION, SURFACE_FILE
 
@@ -147,10 +148,11 @@ def ensure_responses(run_dirs: Sequence[str | Path], config: VirtualLabConfig | 
     dirs = [Path(d) for d in run_dirs]
     for k, d in enumerate(dirs, start=1):
         if not _current(d / RESPONSE_FILE, settings):
-            design = DesignArchive(d.parent).load(d.name)
+            design = load_run_folder(d)
             summary, surface = design_response(design, cfg, vacuum_set_kPa)
-            atomic_save_npz(d / SURFACE_FILE, **surface)
-            atomic_write_json(d / RESPONSE_FILE, summary)
+            with writing(d, "run folder"):
+                atomic_save_npz(d / SURFACE_FILE, **surface)
+                atomic_write_json(d / RESPONSE_FILE, summary)  # last: marks the pair complete
             written += 1
         if progress is not None:
             progress(k, len(dirs))

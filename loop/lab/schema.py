@@ -3,7 +3,8 @@
 Columns, in stored order (the names are shared with :mod:`surrogate.schema`;
 ``datasets/README.md`` is the user-facing description)::
 
-    design_id     str    design id = run-folder name in the design archive
+    design_id     str    design id = run-folder name in the design archive: letters, digits and . _ -
+                         (:func:`surrogate.schema.design_id_problem`; never a path)
     object        str    sphere | cube | coin (METHOD.md section 8)
     dx_mm, dy_mm  float  end-effector offset from the grasp centre (mm), |d| <= 50
     tx_deg, ty_deg float end-effector rotation about x, y (deg), |t| <= 90
@@ -46,10 +47,11 @@ import pyarrow.parquet as pq
 
 from fem.geometry.grasp_objects import OBJECT_DIMENSIONS
 from loop.errors import LoopError
+from surrogate.schema import DESIGN_ID_RULE, design_id_problem
 
-__all__ = ["ARROW_SCHEMA", "COLUMNS", "FAILURE_MODES", "KEY_COLUMNS", "OBJECTS", "SCHEMA_NAME", "BadRow",
-           "Column", "format_timestamp", "read_log_file", "row_key", "rows_to_table", "table_bytes",
-           "validate_rows", "write_log"]
+__all__ = ["ARROW_SCHEMA", "COLUMNS", "DESIGN_ID_RULE", "FAILURE_MODES", "KEY_COLUMNS", "OBJECTS", "SCHEMA_NAME",
+           "BadRow", "Column", "column_problem", "format_timestamp", "read_log_file", "row_key", "rows_to_table",
+           "table_bytes", "validate_rows", "write_log"]
 
 SCHEMA_NAME = "gripforge.grasplog/1"
 
@@ -70,7 +72,7 @@ class Column:
 
 
 COLUMNS: tuple[Column, ...] = (
-    Column("design_id", "id", pa.string(), "run-folder name of the design in the archive"),
+    Column("design_id", "design", pa.string(), "run-folder name of the design in the archive"),
     Column("object", "object", pa.string(), "sphere | cube | coin"),
     Column("dx_mm", "float", pa.float64(), "end-effector offset along x from the grasp centre (mm)"),
     Column("dy_mm", "float", pa.float64(), "end-effector offset along y from the grasp centre (mm)"),
@@ -103,6 +105,7 @@ LIMITS: dict[str, tuple[float, float, str]] = {
     "repeat": (0, 10**6, "repeat indices count from 0"),
     "cycle": (0, 10**8, "the cycle count of a fresh gripper is 0"),
 }
+#: Plan and rig ids (labels, not file names: a plan id may hold the campaign round, ``r03/sphere``).
 ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._:/-]*")
 _MODE = re.compile(r"[a-z][a-z0-9_]*")
 _TRUE = {"true", "1", "yes", "y", "t"}
@@ -198,6 +201,10 @@ def _parse_value(col: Column, value: Any) -> Any:
         if kind == "object":
             if out not in OBJECTS:
                 raise _BadValueError(f"{out!r} is not a test object; use one of {sorted(OBJECTS)}")
+        elif kind == "design":
+            problem = design_id_problem(out)
+            if problem is not None:
+                raise _BadValueError(problem)
         elif kind == "mode":
             if out and not _MODE.fullmatch(out):
                 raise _BadValueError(f"{out!r} is not a failure mode; use '' or one of {list(FAILURE_MODES[1:])} "
@@ -234,6 +241,17 @@ def row_key(row: Mapping[str, Any]) -> tuple:
     return tuple(round(row[k], 6) if isinstance(row[k], float) else row[k] for k in KEY_COLUMNS)
 
 
+def column_problem(columns: Sequence[str]) -> str:
+    """Why a file with these columns is not a grasp log ('' when its columns are the schema's)."""
+    missing = [c for c in COLUMN_NAMES if c not in columns]
+    unknown = [c for c in columns if c not in COLUMN_NAMES]
+    if missing:
+        return f"column(s) {missing} missing from the file; the schema needs {list(COLUMN_NAMES)}"
+    if unknown:
+        return f"unknown column(s) {unknown} in the file; remove or rename them (schema {SCHEMA_NAME})"
+    return ""
+
+
 def validate_rows(rows: Sequence[Mapping[str, Any]], columns: Sequence[str], source: str = "",
                   first_line: int = 1, known_designs: Iterable[str] | None = None,
                   stored_keys: set | None = None) -> tuple[list[dict[str, Any]], list[BadRow]]:
@@ -261,13 +279,7 @@ def validate_rows(rows: Sequence[Mapping[str, Any]], columns: Sequence[str], sou
     bad : list of BadRow
         Rejected rows with one reason each (several problems joined by ``;``).
     """
-    missing = [c for c in COLUMN_NAMES if c not in columns]
-    unknown = [c for c in columns if c not in COLUMN_NAMES]
-    file_reason = ""
-    if missing:
-        file_reason = f"column(s) {missing} missing from the file; the schema needs {list(COLUMN_NAMES)}"
-    elif unknown:
-        file_reason = f"unknown column(s) {unknown} in the file; remove or rename them (schema {SCHEMA_NAME})"
+    file_reason = column_problem(columns)
     designs = None if known_designs is None else set(known_designs)
     seen: dict[tuple, int] = {}
     good: list[dict[str, Any]] = []
@@ -346,32 +358,54 @@ def read_log_file(path: str | Path) -> tuple[list[dict[str, Any]], list[str], in
     if not path.is_file():
         raise LoopError(f"log {path}: no such file; give a grasp log (.parquet or .csv)")
     suffix = path.suffix.lower()
+    if suffix not in (".csv", ".parquet", ".pq", ".jsonl", ".ndjson"):
+        raise LoopError(f"log {path}: unknown format {suffix!r}; give .parquet, .csv or .jsonl")
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise LoopError(f"log {path}: cannot read it ({exc.strerror or exc})") from None
+    if size == 0:
+        raise LoopError(f"log {path}: empty file (0 bytes), no header row; a log starts with the header "
+                        f"{','.join(COLUMN_NAMES)} (datasets/README.md)")
     if suffix == ".csv":
         try:
             text = path.read_text(encoding="utf-8-sig")
         except (OSError, UnicodeDecodeError) as exc:
             raise LoopError(f"log {path}: cannot read it as UTF-8 CSV ({exc})") from None
-        reader = csv.DictReader(io.StringIO(text))
-        columns = [c.strip() for c in (reader.fieldnames or [])]
-        reader.fieldnames = columns
-        rows = [dict(r) for r in reader]
+        if not text.strip():
+            raise LoopError(f"log {path}: holds only white space, no header row; a CSV log starts with the "
+                            f"header {','.join(COLUMN_NAMES)}")
+        try:
+            reader = csv.DictReader(io.StringIO(text))
+            columns = [c.strip() for c in (reader.fieldnames or [])]
+            reader.fieldnames = columns
+            rows = [dict(r) for r in reader]
+        except csv.Error as exc:
+            raise LoopError(f"log {path}: not a readable CSV file ({exc})") from None
         for r in rows:
             r.pop(None, None)  # cells beyond the header: reported as a missing/unknown column mismatch
         return rows, columns, 2
     if suffix in (".parquet", ".pq"):
         try:
             table = pq.read_table(path)
+            return table.to_pylist(), list(table.column_names), 1
         except (OSError, pa.ArrowException) as exc:
             raise LoopError(f"log {path}: not a readable Parquet file ({exc})") from None
-        return table.to_pylist(), list(table.column_names), 1
-    if suffix in (".jsonl", ".ndjson"):
-        rows = []
-        for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
-            if line.strip():
-                try:
-                    rows.append(json.loads(line))
-                except json.JSONDecodeError as exc:
-                    raise LoopError(f"log {path}: line {n} is not JSON ({exc.msg})") from None
-        columns = list(dict.fromkeys(k for r in rows for k in r))
-        return rows, columns, 1
-    raise LoopError(f"log {path}: unknown format {suffix!r}; give .parquet, .csv or .jsonl")
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LoopError(f"log {path}: cannot read it as UTF-8 JSON lines ({exc})") from None
+    rows = []
+    for n, line in enumerate(lines, start=1):
+        if line.strip():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError as exc:
+                raise LoopError(f"log {path}: line {n} is not JSON ({exc.msg})") from None
+            if not isinstance(row, dict):
+                raise LoopError(f"log {path}: line {n} is not a JSON object of the log's columns")
+            rows.append(row)
+    if not rows:
+        raise LoopError(f"log {path}: holds no JSON line; a JSON-lines log has one object per grasp")
+    columns = list(dict.fromkeys(k for r in rows for k in r))
+    return rows, columns, 1

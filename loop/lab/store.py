@@ -9,31 +9,52 @@ Layout of a store folder::
 The parts are the truth; every ``*.parquet`` file in the store is a complete,
 committed part (the surrogate reads them recursively). An import
 
-1. takes the store's lock (``.lock``, created exclusively);
+1. takes the store's lock (``.lock``: see below);
 2. removes leftovers of an interrupted import (``.*.tmp`` files);
 3. reads every log (CSV, Parquet or JSON lines), skips a file whose SHA-256 a
    part already records (re-importing a file adds nothing), and validates every
    row (:func:`loop.lab.schema.validate_rows`: schema, types, units, ranges,
    known design ids, duplicates within the import and against the store);
-4. writes the good rows as one new part to a temporary name and renames it into
+4. writes the quarantine file of the rejected rows (atomically);
+5. writes the good rows as one new part to a temporary name and renames it into
    place (:func:`os.replace`, atomic): this rename is the commit. The part's
    Parquet metadata records its source files and their SHA-256;
-5. then writes the quarantine file and the manifest (both atomically).
+6. then writes the manifest (atomically).
 
-A failure before the rename leaves the store exactly as it was; after it, the
-import is complete (a lost quarantine or manifest is rebuilt by the next
-import, and re-importing the same rows finds them all stored).
+A failure before the rename leaves the store exactly as it was (the quarantine
+file of step 4 is removed again, and folders the import created are removed
+when empty); after it, the import is complete (a lost manifest is rebuilt by
+the next import, and re-importing the same rows finds them all stored). A
+folder that cannot be written (read-only, full) is one :class:`LoopError` line.
+
+The lock
+--------
+``.lock`` holds its owner as JSON (``pid``, ``host``, ``started``, ``token``);
+it comes into being complete (written to a temporary file, then hard-linked to
+``.lock``, which fails when one exists). A lock whose owner is gone, that is on
+this host and its process no longer runs (an import killed with ``kill -9``),
+is taken over, and a line on stderr says so; a live owner, or one on another
+host (whose process cannot be checked), still blocks the import. Takeovers are
+serialised by an advisory lock (``flock``) on the store folder, and a takeover
+removes the stale lock only when it still holds the owner found stale, so two
+importers that find the same stale lock cannot both take it. A lock written by
+an older version holds a bare pid and is checked as one of this host.
 """
 
 from __future__ import annotations
 
 import contextlib
 import csv
+import errno
+import fcntl
 import hashlib
 import io
 import json
 import os
-from collections.abc import Iterable, Sequence
+import socket
+import sys
+import uuid
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -42,11 +63,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from loop.errors import LoopError
+from loop.lab.outputs import created_folders, os_reason, remove_if_empty
 from loop.lab.schema import (
     ARROW_SCHEMA,
     KEY_COLUMNS,
     SCHEMA_NAME,
     BadRow,
+    column_problem,
     format_timestamp,
     read_log_file,
     row_key,
@@ -120,6 +143,114 @@ def _write_part(path: Path, data: bytes) -> Path:
     return atomic_write_bytes(path, data)
 
 
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+#: What :func:`_read_owner` returns when there is no lock file.
+_GONE: dict = {"gone": True}
+
+
+def _read_owner(lock: Path) -> dict:
+    """The owner recorded in a lock file; ``_GONE`` when there is none, ``{}`` when it names none."""
+    try:
+        text = lock.read_text(encoding="utf-8", errors="replace").strip()
+    except FileNotFoundError:
+        return _GONE
+    except OSError:
+        return {}
+    if text.isdigit():  # written by an older version: a bare pid, on the host that imports now
+        return {"pid": int(text), "host": None}
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError:
+        return {}
+    if not isinstance(data, dict) or not isinstance(data.get("pid"), int) or isinstance(data.get("pid"), bool):
+        return {}
+    return data
+
+
+def _create_lock(lock: Path, owner: dict) -> bool:
+    """Create ``lock`` holding ``owner``, complete or not at all; False when a lock exists."""
+    text = json.dumps(owner, sort_keys=True) + "\n"
+    tmp = lock.with_name(f".lock.{owner['token']}.tmp")
+    fd = os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    try:
+        try:
+            os.write(fd, text.encode())
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        try:
+            os.link(tmp, lock)  # fails when the lock exists: the exclusive step
+            return True
+        except FileExistsError:
+            return False
+        except FileNotFoundError:  # our temporary file was cleaned up by the import holding the lock
+            return False
+        except OSError as exc:
+            if exc.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EXDEV, errno.EMLINK):
+                raise
+        try:  # a file system without hard links: an exclusive create, then the owner
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            return False
+        try:
+            os.write(fd, text.encode())
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        return True
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _pid_alive(pid: int) -> bool:
+    """Whether a process ``pid`` runs on this host (a pid we may not signal runs)."""
+    if pid <= 0:
+        return True  # no real owner to check: do not take it over
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True
+    return True
+
+
+def _why_live(owner: dict, root: Path, lock: Path) -> str | None:
+    """The one line that refuses the import while ``owner`` holds the lock; None when the owner is gone."""
+    here = socket.gethostname()
+    if "pid" not in owner:
+        return (f"store {root} is locked ({lock}) by an owner the lock does not name; if no import is running, "
+                "delete the lock file")
+    pid, host = owner["pid"], owner.get("host")
+    since = f" since {owner['started']}" if owner.get("started") else ""
+    if host not in (None, here):
+        return (f"store {root} is locked by import pid {pid} on host {host}{since} ({lock}); this host ({here}) "
+                "cannot tell whether it still runs: wait for it, or, if no import runs there, delete the lock file")
+    if _pid_alive(pid):
+        return (f"store {root} is locked by import pid {pid} on this host{since} ({lock}), which is still running; "
+                "wait for it to finish")
+    return None
+
+
+@contextlib.contextmanager
+def _serialised(folder: Path):
+    """An exclusive advisory lock (``flock``) on ``folder``, released when the block ends or the process dies."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def _bad_part(path: Path, exc: Exception) -> LoopError:
+    return LoopError(f"store part {path}: not readable ({exc}); the store is damaged: move the part out of "
+                     "parts/ and import its source logs again")
+
+
 class LogStore:
     """The grasp-log store of a campaign.
 
@@ -127,12 +258,16 @@ class LogStore:
     ----------
     root : str or Path
         The store folder (created on the first import).
+    log : callable, optional
+        Where the store says what it did beyond the import itself (taking over a stale lock):
+        one line each (default: stderr).
     """
 
-    def __init__(self, root: str | Path) -> None:
+    def __init__(self, root: str | Path, log: Callable[[str], None] | None = None) -> None:
         self.root = Path(root)
         if self.root.exists() and not self.root.is_dir():
             raise LoopError(f"--store {self.root}: exists and is not a folder")
+        self._log = log or _stderr
 
     @property
     def parts_dir(self) -> Path:
@@ -146,7 +281,12 @@ class LogStore:
 
     def read(self) -> pa.Table:
         """Every stored row (an empty table in the schema when the store is empty)."""
-        tables = [pq.read_table(p).select(ARROW_SCHEMA.names).cast(ARROW_SCHEMA) for p in self.parts()]
+        tables = []
+        for p in self.parts():
+            try:
+                tables.append(pq.read_table(p).select(ARROW_SCHEMA.names).cast(ARROW_SCHEMA))
+            except (OSError, pa.ArrowException, KeyError) as exc:
+                raise _bad_part(p, exc) from None
         if not tables:
             return ARROW_SCHEMA.empty_table()
         return pa.concat_tables(tables)
@@ -159,27 +299,56 @@ class LogStore:
         """SHA-256 of every imported file -> the part that holds its rows."""
         out: dict[str, str] = {}
         for p in self.parts():
-            meta = pq.read_schema(p).metadata or {}
-            for src in json.loads(meta.get(b"sources", b"[]")):
-                out[src["sha256"]] = p.name
+            try:
+                meta = pq.read_schema(p).metadata or {}
+                for src in json.loads(meta.get(b"sources", b"[]")):
+                    out[src["sha256"]] = p.name
+            except (OSError, pa.ArrowException, ValueError, KeyError, TypeError) as exc:
+                raise _bad_part(p, exc) from None
         return out
 
     # --- import ------------------------------------------------------------------------
+    @property
+    def lock_path(self) -> Path:
+        return self.root / ".lock"
+
     @contextlib.contextmanager
     def _lock(self):
         self.root.mkdir(parents=True, exist_ok=True)
-        lock = self.root / ".lock"
+        me = {"pid": os.getpid(), "host": socket.gethostname(), "started": format_timestamp(datetime.now(UTC)),
+              "token": uuid.uuid4().hex}
+        previous = self._acquire(me)
+        if previous is not None:
+            self._log(f"store {self.root}: took over the lock {self.lock_path} of import pid {previous['pid']} on "
+                      f"{previous.get('host') or 'this host'}"
+                      + (f" (started {previous['started']})" if previous.get("started") else "")
+                      + ", which is no longer running")
         try:
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            raise LoopError(f"store {self.root} is locked by another import ({lock}); if none is running, "
-                            "delete the lock file") from None
-        try:
-            os.write(fd, str(os.getpid()).encode())
-            os.close(fd)
             yield
         finally:
-            lock.unlink(missing_ok=True)
+            if _read_owner(self.lock_path) == me:  # never remove a lock that is not ours
+                self.lock_path.unlink(missing_ok=True)
+
+    def _acquire(self, me: dict) -> dict | None:
+        """Take the lock for ``me``; returns the stale owner it took over, if any."""
+        lock = self.lock_path
+        for _ in range(8):
+            if _create_lock(lock, me):
+                return None
+            owner = _read_owner(lock)
+            if owner is _GONE:
+                continue  # released meanwhile: try again
+            blocked = _why_live(owner, self.root, lock)
+            if blocked:
+                raise LoopError(blocked)
+            with _serialised(self.root):  # one takeover at a time
+                if _read_owner(lock) != owner:
+                    continue  # someone else took it over, or it was released: look again
+                lock.unlink(missing_ok=True)
+                if _create_lock(lock, me):
+                    return owner
+        raise LoopError(f"store {self.root}: could not take the lock {lock}: other imports keep taking it; "
+                        "try again when they are done")
 
     def _clean_leftovers(self) -> None:
         for folder in (self.root, self.parts_dir, self.root / "quarantine"):
@@ -214,55 +383,99 @@ class LogStore:
         designs = None if known_designs is None else set(known_designs)
         now = now or datetime.now(UTC)
         report = ImportReport(str(self.root), designs_checked=designs is not None)
-        with self._lock():
-            self._clean_leftovers()
-            stored = self.keys()
-            sources = self.sources()
-            good_rows: list[dict] = []
-            bad_rows: list[BadRow] = []
-            new_sources: list[dict] = []
-            seen_now: dict[str, str] = {}
-            for path in paths:
-                data = path.read_bytes()
-                digest = _sha256(data)
-                fr = FileReport(str(path), digest, "imported")
-                report.files.append(fr)
-                if digest in sources or digest in seen_now:
-                    fr.status = "already imported"
-                    fr.note = f"same content as {sources.get(digest) or seen_now[digest]}"
-                    continue
-                try:
-                    raw, columns, first = read_log_file(path)
-                except LoopError as exc:
-                    fr.status, fr.note = "unreadable", str(exc)
-                    continue
-                good, bad = validate_rows(raw, columns, path.name, first, designs, stored)
-                for r in good:
-                    stored.add(row_key(r))
-                fr.rows, fr.good, fr.bad = len(raw), len(good), len(bad)
-                good_rows += good
-                bad_rows += bad
-                seen_now[digest] = path.name
-                new_sources.append({"name": path.name, "sha256": digest, "rows": len(raw), "good": len(good)})
-            stamp = now.strftime("%Y%m%dT%H%M%S%fZ")
-            if good_rows:
-                table = rows_to_table(good_rows, {"sources": json.dumps(new_sources), "store": STORE_FORMAT,
-                                                  "imported_at": format_timestamp(now)})
-                data = table_bytes(table)
-                name = f"part-{len(self.parts()) + 1:06d}-{_sha256(data)[:12]}.parquet"
-                self.parts_dir.mkdir(exist_ok=True)
-                _write_part(self.parts_dir / name, data)  # the commit
-                report.part = str(self.parts_dir / name)
-                report.added = len(good_rows)
-            if bad_rows:
-                report.quarantine_file = str(self._write_quarantine(bad_rows, stamp))
-                report.quarantined = len(bad_rows)
-                for b in bad_rows:
-                    k = _reason_kind(b.reason)
-                    report.reasons[k] = report.reasons.get(k, 0) + 1
-            if good_rows or bad_rows:
-                self._write_manifest()
+        created = created_folders(self.root, self.parts_dir, self.root / "quarantine")
+        state = {"committed": False}
+        try:
+            with self._lock():
+                self._import(paths, designs, now, report, state)
+        except OSError as exc:
+            if not state["committed"]:
+                remove_if_empty(created)
+                raise LoopError(f"store {self.root}: cannot write ({os_reason(exc)}); nothing was imported: free "
+                                "space or make the folder writable (or choose another --store), then import "
+                                "again") from None
+            raise LoopError(f"store {self.root}: the rows were stored ({report.part}) but the manifest could not "
+                            f"be written ({os_reason(exc)}); free space and import again to rebuild it") from None
+        except BaseException:
+            if not state["committed"]:
+                remove_if_empty(created)
+            raise
+        if not (report.added or report.quarantined):
+            remove_if_empty(created)  # nothing stored: leave no empty store behind
         return report
+
+    def _import(self, paths: list[Path], designs: set | None, now: datetime, report: ImportReport,
+                state: dict) -> None:
+        """The body of :meth:`import_files`, under the lock."""
+        self._clean_leftovers()
+        stored = self.keys()
+        sources = self.sources()
+        good_rows: list[dict] = []
+        bad_rows: list[BadRow] = []
+        new_sources: list[dict] = []
+        seen_now: dict[str, str] = {}
+        for path in paths:
+            fr = FileReport(str(path), "", "imported")
+            report.files.append(fr)
+            try:
+                data = path.read_bytes()
+            except OSError as exc:
+                fr.status, fr.note = "unreadable", f"cannot read it ({exc.strerror or exc})"
+                continue
+            digest = fr.sha256 = _sha256(data)
+            if digest in sources or digest in seen_now:
+                fr.status = "already imported"
+                fr.note = f"same content as {sources.get(digest) or seen_now[digest]}"
+                continue
+            try:
+                raw, columns, first = read_log_file(path)
+            except LoopError as exc:
+                fr.status, fr.note = "unreadable", str(exc)
+                continue
+            if not raw:
+                problem = column_problem(columns)
+                if problem:  # no row to quarantine, but the file is not a log
+                    fr.status, fr.note = "unreadable", f"log {path}: {problem}"
+                    continue
+                fr.note = "a header and no grasp rows"
+            good, bad = validate_rows(raw, columns, path.name, first, designs, stored)
+            for r in good:
+                stored.add(row_key(r))
+            fr.rows, fr.good, fr.bad = len(raw), len(good), len(bad)
+            good_rows += good
+            bad_rows += bad
+            seen_now[digest] = path.name
+            new_sources.append({"name": path.name, "sha256": digest, "rows": len(raw), "good": len(good)})
+        stamp = now.strftime("%Y%m%dT%H%M%S%fZ")
+        part = data = None
+        if good_rows:
+            table = rows_to_table(good_rows, {"sources": json.dumps(new_sources), "store": STORE_FORMAT,
+                                              "imported_at": format_timestamp(now)})
+            data = table_bytes(table)
+            part = self.parts_dir / f"part-{len(self.parts()) + 1:06d}-{_sha256(data)[:12]}.parquet"
+        quarantine = None
+        try:
+            if bad_rows:
+                quarantine = self._write_quarantine(bad_rows, stamp)
+            if part is not None:
+                self.parts_dir.mkdir(exist_ok=True)
+                _write_part(part, data)  # the commit
+        except BaseException:
+            if quarantine is not None:
+                quarantine.unlink(missing_ok=True)
+            raise
+        state["committed"] = True
+        if part is not None:
+            report.part = str(part)
+            report.added = len(good_rows)
+        if bad_rows:
+            report.quarantine_file = str(quarantine)
+            report.quarantined = len(bad_rows)
+            for b in bad_rows:
+                k = _reason_kind(b.reason)
+                report.reasons[k] = report.reasons.get(k, 0) + 1
+        if good_rows or bad_rows or (self.parts() and not (self.root / "manifest.json").is_file()):
+            self._write_manifest()
 
     def _write_quarantine(self, bad: list[BadRow], stamp: str) -> Path:
         from fem.io import atomic_write_text

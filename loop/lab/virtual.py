@@ -77,6 +77,7 @@ from loop.lab.contact import Obstacle, contact_forces, plane_obstacle, retention
 from loop.lab.objects import GraspObject, approach_height, make_object, pose_transform
 from loop.lab.schema import format_timestamp, rows_to_table
 from loop.lab.virtual_config import VirtualLabConfig
+from surrogate.schema import check_design_id
 
 __all__ = ["DesignReport", "GraspModel", "cluster_nodes", "emulate", "stable_rng"]
 
@@ -323,6 +324,8 @@ def emulate(plan_rows: Sequence[dict], archive: DesignArchive, config: VirtualLa
     by_design: dict[str, list[dict]] = {}
     for r in plan_rows:
         by_design.setdefault(str(r["design_id"]), []).append(r)
+    for d in by_design:
+        check_design_id(d, "plan design_id", LoopError)  # a name, never a path out of the archive
     missing = [d for d in by_design if d not in archive]
     if missing:
         raise LoopError(f"plan designs {missing} are not in the archive {archive.root}; pass --designs DIR")

@@ -114,7 +114,7 @@ def test_a_crash_inside_the_atomic_write_leaves_no_part(tmp_path, monkeypatch):
         return real_replace(src, dst)
 
     monkeypatch.setattr(fem.io.os, "replace", replace)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(LoopError, match="disk full"):  # a failed write is one line, not a traceback
         st.import_files([_csv(tmp_path / "log.csv", [good_row()])])
     assert st.parts() == [] and st.read().num_rows == 0
     assert not list((tmp_path / "store").rglob("*.tmp"))
