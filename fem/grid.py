@@ -10,6 +10,7 @@ and dof ``dim * node + component``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -20,6 +21,20 @@ from fem.errors import FemError
 
 #: Axis names of 2D and 3D grids, in array order.
 AXES = {2: ("x", "z"), 3: ("x", "y", "z")}
+
+#: Bytes per entry of the element-matrix triplets while the stiffness pattern is built
+#: (:class:`fem.assembly.PatternAssembler`: rows, cols, keys, the sort and its inverse, element and
+#: local indices, the coefficient map's data and indices): measured 1.57 GB peak for the paper mesh
+#: (31,250 hexes, 18.0 M triplets), 87 bytes per triplet with the interpreter.
+ASSEMBLY_BYTES_PER_TRIPLET = 80
+
+#: Nonzeros of the elastic Cholesky factor (PARDISO, nested dissection) per ``n ** (4/3)`` in 3D and per
+#: ``n * log2(n)`` in 2D, ``n`` the free dofs: measured 12 to 19.5 in 3D on 1.8 k to 101 k dofs (growing
+#: slowly; 25 bounds it up to about a million dofs), 4.7 to 5.3 in 2D on 15 k to 160 k dofs.
+FACTOR_FILL = {3: 25.0, 2: 7.0}
+
+#: The same for the scalar Darcy problem (one dof per node): measured 8.5 to 9.7 in 3D on 4 k to 70 k nodes.
+SCALAR_FACTOR_FILL = {3: 12.0, 2: 7.0}
 
 
 @dataclass(frozen=True)
@@ -141,6 +156,77 @@ class Grid:
         if name not in self.axes:
             raise FemError(f"axis {name!r} is not an axis of a {self.dim}D grid; use one of {self.axes}")
         return self.axes.index(name)
+
+    def memory_estimate(self, darcy: bool = True) -> dict[str, float]:
+        """A rough upper estimate (bytes) of what an analysis on this grid holds at its peak.
+
+        Counts what :class:`fem.analysis.Model` builds: the element connectivity and node
+        coordinates, the stiffness pattern (its nonzeros, about ``(3^dim) * dim`` per dof, and the
+        coefficient map of every element-matrix entry), the transient triplets while the pattern is
+        built (:data:`ASSEMBLY_BYTES_PER_TRIPLET`), the Darcy pattern and coupling matrix, and the
+        direct solver's Cholesky factor in float64 (the fill-in bound :data:`FACTOR_FILL`).
+
+        Returns
+        -------
+        dict
+            ``{'connectivity', 'pattern', 'assembly', 'factor', 'darcy', 'peak'}`` in bytes; ``peak``
+            is the stored arrays plus the larger of the assembly transient and the factor.
+        """
+        d = self.dim
+        nel, nn = float(math.prod(self.shape)), float(math.prod(n + 1 for n in self.shape))
+        corners = 2.0 ** d
+        nd = d * corners  # dofs per element
+        ndof = d * nn
+        connectivity = 8.0 * nel * (corners + nd) + 8.0 * nn * d * 2  # element nodes and dofs, coordinates
+        triplets = nel * nd * nd
+        pattern = ndof * (3.0 ** d) * d * 12.0 + triplets * 12.0  # CSR pattern and the coefficient map
+        assembly = triplets * ASSEMBLY_BYTES_PER_TRIPLET
+        fill = ndof ** (4.0 / 3.0) if d == 3 else ndof * max(math.log2(max(ndof, 2.0)), 1.0)
+        factor = 8.0 * FACTOR_FILL[d] * fill
+        darcy_bytes = 0.0
+        if darcy:
+            scalar_fill = nn ** (4.0 / 3.0) if d == 3 else nn * max(math.log2(max(nn, 2.0)), 1.0)
+            darcy_bytes = (2 * nel * corners * corners * 12.0 + nel * nd * corners * 24.0
+                           + 8.0 * SCALAR_FACTOR_FILL[d] * scalar_fill)
+        peak = connectivity + pattern + darcy_bytes + max(assembly, factor)
+        return {"connectivity": connectivity, "pattern": pattern, "assembly": assembly, "factor": factor,
+                "darcy": darcy_bytes, "peak": peak}
+
+    def check_memory(self, darcy: bool = True, available_bytes: float | None = None, where: str = "grid.shape"
+                     ) -> float:
+        """Refuse a grid whose analysis cannot fit in this machine's memory, before anything is allocated.
+
+        Parameters
+        ----------
+        darcy : bool
+            Whether the model has a Darcy pressure problem too.
+        available_bytes : float, optional
+            The memory to compare with; the machine's physical memory (:func:`psutil.virtual_memory`)
+            by default.
+        where : str
+            The key named in the message.
+
+        Returns
+        -------
+        float
+            The estimate in bytes.
+
+        Raises
+        ------
+        FemError
+            When the estimate (:meth:`memory_estimate`) exceeds the memory, naming both in GB.
+        """
+        estimate = self.memory_estimate(darcy)["peak"]
+        if available_bytes is None:
+            import psutil
+
+            available_bytes = float(psutil.virtual_memory().total)
+        if estimate > available_bytes:
+            raise FemError(
+                f"{where} = {list(self.shape)} ({self.n_elements:,} elements, {self.n_dofs:,} dofs) needs about "
+                f"{estimate / 1e9:,.1f} GB for one analysis (assembly and direct factor), but this machine has "
+                f"{available_bytes / 1e9:,.1f} GB of memory; use a coarser grid (fewer elements per axis)")
+        return estimate
 
     def refine(self, factor: int) -> Grid:
         """A grid of the same domain with ``factor`` times more elements per axis."""

@@ -21,12 +21,15 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import errno
 import io
 import json
 import math
 import os
 import tempfile
 import tomllib
+import zipfile
+import zlib
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path, PurePath
 from typing import IO, Any
@@ -42,7 +45,12 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "describe_os_error",
     "read_csv_rows",
+    "read_npz",
+    "read_npz_array",
+    "read_text",
+    "read_toml",
     "to_jsonable",
 ]
 
@@ -109,7 +117,10 @@ def atomic_open(path: PathLike, mode: str = "w", encoding: str = "utf-8") -> Ite
         perm = path.stat().st_mode & 0o7777
     except FileNotFoundError:
         perm = 0o666 & ~_umask()
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:  # a read-only or full folder: name it
+        raise _with_path(exc, path.parent) from None
     tmp = Path(tmp_name)
     try:
         if mode == "w":
@@ -122,8 +133,12 @@ def atomic_open(path: PathLike, mode: str = "w", encoding: str = "utf-8") -> Ite
             os.fsync(fh.fileno())
         os.chmod(tmp, perm)
         os.replace(tmp, path)
+    except OSError as exc:  # ENOSPC while writing names no file: name the destination
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise _with_path(exc, path) from exc
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
+        with contextlib.suppress(OSError):
             tmp.unlink()
         raise
     _fsync_dir(path.parent)
@@ -143,7 +158,10 @@ def atomic_write_with(path: PathLike, write: Callable[[Path], None]) -> Path:
         perm = path.stat().st_mode & 0o7777
     except FileNotFoundError:
         perm = 0o666 & ~_umask()
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
+    try:
+        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
+    except OSError as exc:
+        raise _with_path(exc, path.parent) from None
     os.close(fd)
     tmp = Path(name)
     try:
@@ -152,38 +170,135 @@ def atomic_write_with(path: PathLike, write: Callable[[Path], None]) -> Path:
             os.fsync(fh.fileno())
         os.chmod(tmp, perm)
         os.replace(tmp, path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise _with_path(exc, path) from exc
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            tmp.unlink()
         raise
     _fsync_dir(path.parent)
     return path
 
 
-def read_npz_array(path: PathLike, key: str, what: str) -> np.ndarray:
-    """One float array of an ``.npz`` file; a missing file, key or unreadable file is a :class:`FemError`."""
+#: What a truncated or corrupt ``.npz`` raises inside :func:`numpy.load` (a zip archive of ``.npy`` members).
+_NPZ_ERRORS: tuple[type[BaseException], ...] = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile,
+                                                 zlib.error, NotImplementedError, RuntimeError)
+
+
+def _npz_problem(exc: BaseException) -> str:
+    """What is wrong with an unreadable ``.npz``, in words, from the error :func:`numpy.load` raised."""
+    text = str(exc).strip() or type(exc).__name__
+    if isinstance(exc, zipfile.BadZipFile | zlib.error | EOFError):
+        return f"truncated or corrupt ({text})"
+    if isinstance(exc, ValueError) and "pickle" in text:
+        return "not an .npz archive of arrays (numpy would have to unpickle it, which gripforge never does)"
+    return f"not a readable .npz file ({text})"
+
+
+def read_npz(path: PathLike, what: str, keys: Sequence[str] | None = None,
+             fix: str = "write it again (or give another file)") -> dict[str, np.ndarray]:
+    """Every array (or the named ones) of an ``.npz`` file, read into memory.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The file.
+    what : str
+        How the file is named in messages (an option such as ``--design``, or ``checkpoint``).
+    keys : sequence of str, optional
+        Arrays that must be present; only these are read. All arrays by default.
+    fix : str, optional
+        What the user should do about an unreadable file, the end of the message.
+
+    Returns
+    -------
+    dict of str to ndarray
+
+    Raises
+    ------
+    FemError
+        One line naming the file and what is wrong: missing, not a zip archive, truncated or
+        corrupt (a member that does not decompress), a missing key, or pickled data (never loaded).
+    """
     path = Path(path)
     if not path.is_file():
         raise FemError(f"{what} {path}: no such file; give a .npz written by gripforge")
     try:
-        with np.load(path) as data:
-            if key not in data:
-                raise FemError(f"{what} {path}: no array {key!r} inside (keys: {sorted(data.files)})")
-            return np.array(data[key], dtype=float)
-    except (OSError, ValueError) as exc:
-        if isinstance(exc, FemError):
-            raise
-        raise FemError(f"{what} {path}: not a readable .npz file ({exc})") from None
+        with np.load(path, allow_pickle=False) as data:
+            if not hasattr(data, "files"):
+                raise FemError(f"{what} {path}: holds a single .npy array, not an .npz archive of named arrays")
+            names = list(data.files) if keys is None else list(keys)
+            missing = [k for k in names if k not in data.files]
+            if missing:
+                raise FemError(f"{what} {path}: no array {missing[0]!r} inside (keys: {sorted(data.files)}); {fix}")
+            return {k: np.asarray(data[k]) for k in names}
+    except FemError:
+        raise
+    except _NPZ_ERRORS as exc:
+        raise FemError(f"{what} {path}: {_npz_problem(exc)}; {fix}") from None
+
+
+def read_npz_array(path: PathLike, key: str, what: str) -> np.ndarray:
+    """One float array of an ``.npz`` file; a missing, truncated or corrupt file or key is a :class:`FemError`.
+
+    The message names the file and what is wrong (see :func:`read_npz`); an array that is not numeric,
+    or holds NaN or infinities, is refused too.
+    """
+    arr = read_npz(path, what, [key])[key]
+    if arr.dtype.kind not in "biuf":
+        raise FemError(f"{what} {path}: array {key!r} has dtype {arr.dtype}, not numbers")
+    arr = np.array(arr, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise FemError(f"{what} {path}: array {key!r} holds {int(np.sum(~np.isfinite(arr)))} NaN or infinite "
+                       "value(s); give a design with finite values")
+    return arr
+
+
+def read_text(path: PathLike, what: str) -> str:
+    """A UTF-8 text file's contents; a missing, unreadable or non-UTF-8 file is a :class:`FemError`."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except IsADirectoryError:
+        raise FemError(f"{what} {path} is a folder; give the path of a file") from None
+    except OSError as exc:
+        raise FemError(f"{what} {path} cannot be read: {describe_os_error(exc)}") from None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise FemError(f"{what} {path} is not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}); "
+                       "save it as UTF-8") from None
 
 
 def read_toml(path: PathLike, what: str) -> dict:
-    """Parse a TOML file; a missing or malformed file is a :class:`FemError` naming ``what``."""
+    """Parse a TOML file; a missing, non-UTF-8 or malformed file is a :class:`FemError` naming ``what``."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise FemError(f"{what} {path} does not exist; give the path of a .toml file")
+    text = read_text(path, what)
     try:
-        return tomllib.loads(path.read_text())
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise FemError(f"{what} {path} is not valid TOML: {exc}") from None
+
+
+def describe_os_error(exc: OSError) -> str:
+    """``exc`` in words for one line: its path, its meaning and the errno's name (``ENOSPC``)."""
+    code = errno.errorcode.get(exc.errno, "") if exc.errno is not None else ""
+    meaning = exc.strerror or (os.strerror(exc.errno) if exc.errno else str(exc))
+    where = f"{exc.filename}: " if exc.filename else ""
+    return f"{where}{meaning}" + (f" ({code})" if code else "")
+
+
+def _with_path(exc: OSError, path: Path) -> OSError:
+    """The same kind of :class:`OSError` as ``exc``, naming ``path`` when it named no file."""
+    if exc.filename or exc.errno is None:
+        return exc
+    new = OSError(exc.errno, exc.strerror or os.strerror(exc.errno), str(path))
+    new.__cause__ = exc
+    return new
 
 
 def atomic_write_text(path: PathLike, text: str) -> Path:
@@ -381,6 +496,14 @@ def append_csv_row(path: PathLike, header: Sequence[str], row: Mapping[str, Any]
     line = _csv_line([_csv_cell(v) for v in values])
 
     _check_folder(path)
+    try:
+        return _append_line(path, header, line)
+    except OSError as exc:
+        raise _with_path(exc, path) from exc
+
+
+def _append_line(path: Path, header: list[str], line: str) -> Path:
+    """The body of :func:`append_csv_row`: cut a torn tail, check the header, append, fsync."""
     with open(path, "a+b") as fh:
         size = fh.seek(0, os.SEEK_END)
         if size:

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -48,13 +49,29 @@ import numpy as np
 from fem.analysis import Evaluation, Model
 from fem.costs import COSTS, DEFAULT_PENALTY_WEIGHT, CostFunction
 from fem.errors import FemError
-from fem.io import atomic_save_npz
+from fem.io import atomic_save_npz, read_npz
 from fem.mma import MMA
 from fem.progress import Progress
 from fem.scene import Scene
 
 OPTIMIZERS = ("mma", "nlopt_mma", "nlopt_ccsaq")
+
+#: The end of the message about a checkpoint that cannot be read.
+CORRUPT_CHECKPOINT_FIX = ("the run cannot be resumed from it: start it over with --overwrite (or delete the "
+                          "checkpoint), or give a new --out")
 STATUSES = ("converged", "max_iter", "stalled", "diverged", "failed")
+
+
+def default_cost(scene: Scene) -> str:
+    """The cost a scene gets when none is given: what its model can evaluate.
+
+    ``'lin'`` (the paper's linear energy-loss penalty) for a scene with an ``[output]`` edge and a
+    ``[darcy]`` model, ``'unpen'`` (``-delta / SE^(1/n)``) with an output but no Darcy model,
+    ``'compliance'`` (minimum strain energy) without an output edge.
+    """
+    if scene.output is None:
+        return "compliance"
+    return "lin" if scene.darcy is not None else "unpen"
 
 
 @dataclass(frozen=True)
@@ -121,7 +138,7 @@ class Settings:
                      penalty_weight=self.penalty_weight)  # validates n, A, B, E_id and the weight
         if self.optimizer not in OPTIMIZERS:
             raise FemError(f"optimize.optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
-        if not (isinstance(self.move, (int, float)) and 0 < self.move <= 1):
+        if isinstance(self.move, bool) or not (isinstance(self.move, (int, float)) and 0 < self.move <= 1):
             raise FemError(f"optimize.move must lie in (0, 1] (a fraction of the variable range), got {self.move}")
         for name in ("max_iter", "checkpoint_every", "stall_window", "diverge_window", "inner_maxeval", "cost_window"):
             value = getattr(self, name)
@@ -129,8 +146,10 @@ class Settings:
                 raise FemError(f"optimize.{name} must be a positive integer, got {value!r}")
         for name in ("change_tol", "cost_tol", "stall_rel", "dual_ftol_rel"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and value > 0):
-                raise FemError(f"optimize.{name} must be positive, got {value!r}")
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise FemError(f"optimize.{name} must be a positive finite number, got {value!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
+            raise FemError(f"optimize.seed must be an integer, got {self.seed!r}")
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "optimize") -> Settings:
@@ -172,6 +191,8 @@ class Design:
         Final and initial cost.
     history : list of dict
         One row per iteration (cost, SE, D, EL, change, volume fractions, seconds).
+    already_finished : bool
+        True when ``out_dir`` held a finished run's checkpoint, so no iteration was done.
     """
 
     x: np.ndarray
@@ -184,6 +205,7 @@ class Design:
     cost_value: float
     initial_cost: float
     history: list[dict] = field(default_factory=list)
+    already_finished: bool = False
 
 
 def _fingerprint(scene: Scene, settings: Settings, x0: np.ndarray) -> str:
@@ -241,24 +263,38 @@ class _Loop:
         )
 
     def load(self, path: Path, fingerprint: str) -> bool:
+        """Resume from the checkpoint at ``path``; False when it belongs to another scene, settings or start.
+
+        A checkpoint that cannot be read (truncated, corrupt, missing entries) is a :class:`FemError`
+        saying so and how to start over: resuming from it is impossible, and silently starting over
+        would hide that the run folder is damaged.
+        """
+        def corrupt(problem: str) -> FemError:
+            return FemError(f"checkpoint {path}: {problem}; {CORRUPT_CHECKPOINT_FIX}")
+
+        data = read_npz(path, "checkpoint", fix=CORRUPT_CHECKPOINT_FIX)
         try:
-            with np.load(path) as data:
-                if str(data["fingerprint"]) != fingerprint:
-                    return False
-                self.x = np.array(data["x"])
-                self.iteration = int(data["iteration"])
-                self.scale = float(data["scale"])
-                self.initial_cost = float(data["initial_cost"])
-                self.seconds_before = float(data["seconds"])
-                self.history = json.loads(str(data["history"]))
-                self.cost = CostFunction(**json.loads(str(data["cost"])))
-                self.mma.load_state_dict({k[4:]: data[k] for k in data.files if k.startswith("mma_")})
-                finished = json.loads(str(data["finished"]))
-                self.finished = tuple(finished) if finished else None
-                if self.finished and self.finished[0] == "max_iter" and self.iteration < self.settings.max_iter:
-                    self.finished = None  # stopped by a smaller cap: continue to the new one
-        except (OSError, KeyError, ValueError):
-            return False
+            if str(data["fingerprint"]) != fingerprint:
+                return False
+            state = {k[4:]: data[k] for k in data if k.startswith("mma_")}
+            x = np.array(data["x"], dtype=float)
+            if x.shape != self.x0.shape or not np.all(np.isfinite(x)):
+                raise ValueError(f"design of shape {x.shape}, the scene needs {self.x0.shape}")
+            iteration = int(data["iteration"])
+            scale = float(data["scale"])
+            initial_cost = float(data["initial_cost"])
+            seconds = float(data["seconds"])
+            history = json.loads(str(data["history"]))
+            cost = CostFunction(**json.loads(str(data["cost"])))
+            finished = json.loads(str(data["finished"]))
+            self.mma.load_state_dict(state)
+        except (KeyError, ValueError, TypeError) as exc:
+            raise corrupt(f"corrupt entries ({type(exc).__name__}: {exc})") from None
+        self.x, self.iteration, self.scale, self.initial_cost = x, iteration, scale, initial_cost
+        self.seconds_before, self.history, self.cost = seconds, history, cost
+        self.finished = tuple(finished) if finished else None
+        if self.finished and self.finished[0] == "max_iter" and self.iteration < self.settings.max_iter:
+            self.finished = None  # stopped by a smaller cap: continue to the new one
         return True
 
     # --- one evaluation -----------------------------------------------------------
@@ -331,6 +367,7 @@ def optimize(
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         ckpt = Path(out_dir) / "checkpoint.npz"
     resumed = ckpt is not None and ckpt.is_file() and loop.load(ckpt, fingerprint)
+    already_finished = resumed and loop.finished is not None
     t_start = time.perf_counter()
     if not resumed:
         try:
@@ -340,15 +377,24 @@ def optimize(
                           seconds=time.perf_counter() - t_start, cost=loop.cost, cost_value=float("nan"),
                           initial_cost=float("nan"))
     status, reason = loop.finished or ("max_iter", f"reached the iteration cap of {settings.max_iter}")
-    if loop.finished is None:
-        status, reason = _iterate(loop, settings, progress, ckpt, fingerprint, t_start)
-        if ckpt is not None:
-            loop.save(ckpt, fingerprint, loop.seconds_before + time.perf_counter() - t_start, (status, reason))
+    bar = progress if isinstance(progress, Progress) else Progress(settings.max_iter, enabled=bool(progress))
     try:
-        ev_final, final_cost, _ = loop.evaluate(loop.x)
-    except FemError as exc:  # the cost itself failed (an overflowing penalty): report, do not raise
-        ev_final, final_cost = loop.model.evaluate(loop.x, gradients=()), float("nan")
-        status, reason = "failed", (reason if status == "failed" else f"final cost: {exc}")
+        if loop.finished is None:
+            status, reason = _iterate(loop, settings, bar, ckpt, fingerprint, t_start)
+            if ckpt is not None:
+                loop.save(ckpt, fingerprint, loop.seconds_before + time.perf_counter() - t_start, (status, reason))
+        try:
+            ev_final, final_cost, _ = loop.evaluate(loop.x)
+        except FemError as exc:  # the cost itself failed (an overflowing penalty): report, do not raise
+            ev_final, final_cost = loop.model.evaluate(loop.x, gradients=()), float("nan")
+            status, reason = "failed", (reason if status == "failed" else f"final cost: {exc}")
+        if not already_finished:
+            # the iteration lines show the design each step started from; this is the design the steps ended with
+            bar.final(loop.iteration, cost=final_cost, SE=ev_final.strain_energy_mJ,
+                      D=ev_final.output_displacement_mm, EL=ev_final.energy_loss)
+    finally:
+        if not isinstance(progress, Progress):
+            bar.close()
     if status != "failed" and not final_cost < loop.initial_cost:
         status, reason = "failed", (f"no better than its start: cost {final_cost:.6g} vs initial "
                                     f"{loop.initial_cost:.6g} ({reason})")
@@ -357,47 +403,42 @@ def optimize(
     return Design(
         x=loop.x, evaluation=ev_final, status=status, reason=reason, iterations=loop.iteration,
         seconds=loop.seconds_before + time.perf_counter() - t_start, cost=loop.cost, cost_value=final_cost,
-        initial_cost=loop.initial_cost, history=loop.history,
+        initial_cost=loop.initial_cost, history=loop.history, already_finished=already_finished,
     )
 
 
-def _iterate(loop: _Loop, settings: Settings, progress: bool | Progress, ckpt: Path | None, fingerprint: str,
+def _iterate(loop: _Loop, settings: Settings, bar: Progress, ckpt: Path | None, fingerprint: str,
              t_start: float) -> tuple[str, str]:
     """The MMA iterations; returns the status and reason they end with."""
-    bar = progress if isinstance(progress, Progress) else Progress(settings.max_iter, enabled=bool(progress))
-    try:
-        while loop.iteration < settings.max_iter:
-            t_it = time.perf_counter()
-            try:
-                ev, value, grad = loop.evaluate(loop.x)
-            except FemError as exc:  # e.g. an exponential penalty that overflows
-                return "failed", f"iteration {loop.iteration}: {exc}"
-            if not ev.converged:
-                return "failed", f"iteration {loop.iteration}: {ev.reason}"
-            if not (np.isfinite(value) and np.all(np.isfinite(grad))):
-                return "failed", f"iteration {loop.iteration}: the cost or its gradient is not finite"
-            fval, dfdx = loop.constraints(ev)
-            scale = min(loop.scale, 1.0 / max(abs(value), 1e-300))  # keeps the cost O(1) against the volume
-            x_new = loop.mma.step(loop.x.ravel(), value * scale, grad.ravel() * scale, fval, dfdx)
-            x_new = x_new.reshape(loop.x.shape)
-            change = float(np.abs(x_new - loop.x).max())
-            row = {"iteration": loop.iteration, "cost": value, "SE": ev.strain_energy_mJ,
-                   "D": ev.output_displacement_mm, "EL": ev.energy_loss, "change": change,
-                   **{f"vol{k + 1}": float(v) for k, v in enumerate(ev.volume_fractions)},
-                   "max_constraint": float(fval.max()), "seconds": time.perf_counter() - t_it}
-            loop.history.append(row)
-            loop.x = x_new
-            loop.iteration += 1
-            bar.update(loop.iteration, cost=value, SE=ev.strain_energy_mJ, D=ev.output_displacement_mm,
-                       EL=ev.energy_loss, change=change)
-            stop = _stopping_rule(loop.history, settings, loop.initial_cost, 1.0 / loop.scale)
-            if ckpt is not None and loop.iteration % settings.checkpoint_every == 0:
-                loop.save(ckpt, fingerprint, loop.seconds_before + time.perf_counter() - t_start, stop)
-            if stop is not None:
-                return stop
-    finally:
-        if not isinstance(progress, Progress):
-            bar.close()
+    while loop.iteration < settings.max_iter:
+        t_it = time.perf_counter()
+        try:
+            ev, value, grad = loop.evaluate(loop.x)
+        except FemError as exc:  # e.g. an exponential penalty that overflows
+            return "failed", f"iteration {loop.iteration}: {exc}"
+        if not ev.converged:
+            return "failed", f"iteration {loop.iteration}: {ev.reason}"
+        if not (np.isfinite(value) and np.all(np.isfinite(grad))):
+            return "failed", f"iteration {loop.iteration}: the cost or its gradient is not finite"
+        fval, dfdx = loop.constraints(ev)
+        scale = min(loop.scale, 1.0 / max(abs(value), 1e-300))  # keeps the cost O(1) against the volume
+        x_new = loop.mma.step(loop.x.ravel(), value * scale, grad.ravel() * scale, fval, dfdx)
+        x_new = x_new.reshape(loop.x.shape)
+        change = float(np.abs(x_new - loop.x).max())
+        row = {"iteration": loop.iteration, "cost": value, "SE": ev.strain_energy_mJ,
+               "D": ev.output_displacement_mm, "EL": ev.energy_loss, "change": change,
+               **{f"vol{k + 1}": float(v) for k, v in enumerate(ev.volume_fractions)},
+               "max_constraint": float(fval.max()), "seconds": time.perf_counter() - t_it}
+        loop.history.append(row)
+        loop.x = x_new
+        loop.iteration += 1
+        bar.update(loop.iteration, cost=value, SE=ev.strain_energy_mJ, D=ev.output_displacement_mm,
+                   EL=ev.energy_loss, change=change)
+        stop = _stopping_rule(loop.history, settings, loop.initial_cost, 1.0 / loop.scale)
+        if ckpt is not None and loop.iteration % settings.checkpoint_every == 0:
+            loop.save(ckpt, fingerprint, loop.seconds_before + time.perf_counter() - t_start, stop)
+        if stop is not None:
+            return stop
     return "max_iter", f"reached the iteration cap of {settings.max_iter}"
 
 
@@ -458,18 +499,27 @@ def _optimize_nlopt(loop: _Loop, progress: bool | Progress) -> Design:
                              **{f"vol{k + 1}": float(v) for k, v in enumerate(ev.volume_fractions)},
                              "max_constraint": float(fval.max()), "seconds": t - clock["t"]})
         clock["t"] = t
+        bar.update(len(loop.history), cost=value, SE=ev.strain_energy_mJ, D=ev.output_displacement_mm,
+                   EL=ev.energy_loss)
         return value * loop.scale, grad.ravel() * loop.scale, fval, dfdx
 
+    bar = progress if isinstance(progress, Progress) else Progress(None, enabled=bool(progress))
     try:
-        res = minimize(evaluate, loop.x0.ravel(), 0.0, 1.0, method=s.optimizer, max_iter=s.max_iter,
-                       options={"xtol": 1e-2 * s.change_tol, "ftol_rel": 1e-6, "inner_maxeval": s.inner_maxeval,
-                                "dual_ftol_rel": s.dual_ftol_rel})
-    except _AnalysisFailedError as exc:
-        return Design(x=loop.x0, evaluation=exc.evaluation, status="failed", reason=exc.reason,
-                      iterations=len(loop.history), seconds=time.perf_counter() - t0, cost=loop.cost,
-                      cost_value=float("nan"), initial_cost=loop.initial_cost, history=loop.history)
-    x = res.x.reshape(shape)
-    ev, value, _ = loop.evaluate(x)
+        try:
+            res = minimize(evaluate, loop.x0.ravel(), 0.0, 1.0, method=s.optimizer, max_iter=s.max_iter,
+                           options={"xtol": 1e-2 * s.change_tol, "ftol_rel": 1e-6,
+                                    "inner_maxeval": s.inner_maxeval, "dual_ftol_rel": s.dual_ftol_rel})
+        except _AnalysisFailedError as exc:
+            return Design(x=loop.x0, evaluation=exc.evaluation, status="failed", reason=exc.reason,
+                          iterations=len(loop.history), seconds=time.perf_counter() - t0, cost=loop.cost,
+                          cost_value=float("nan"), initial_cost=loop.initial_cost, history=loop.history)
+        x = res.x.reshape(shape)
+        ev, value, _ = loop.evaluate(x)
+        bar.final(res.iterations, cost=value, SE=ev.strain_energy_mJ, D=ev.output_displacement_mm,
+                  EL=ev.energy_loss)
+    finally:
+        if not isinstance(progress, Progress):
+            bar.close()
     status = {"converged": "converged", "max_iter": "max_iter"}.get(res.status, "failed")
     reason = res.reason
     if status != "failed" and not value < loop.initial_cost:

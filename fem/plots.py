@@ -27,9 +27,9 @@ __all__ = ["CONVERGENCE_METRICS", "material_map", "plot_convergence", "plot_desi
 #: Panels of :func:`plot_convergence`, top to bottom: history key and axis label.
 CONVERGENCE_METRICS: tuple[tuple[str, str], ...] = (
     ("cost", "cost"),
-    ("SE", "strain energy SE"),
-    ("D", "D"),
-    ("EL", "EL"),
+    ("SE", "strain energy SE (mJ)"),
+    ("D", "output displacement D (mm)"),
+    ("EL", "energy loss EL"),
     ("change", "max change"),
 )
 

@@ -124,6 +124,17 @@ class Progress:
             rest = " ".join(f"{k}={v}" for k, v in fields.items() if k != "iter")
             self._print(f"{head} {rest}")
 
+    def final(self, iterations: int, **metrics: Any) -> None:
+        """Report the design the iterations ended with (the last :meth:`update` shows the one its step began from).
+
+        Prints ``final after N iterations cost=... SE=...`` with the formatting of the iteration
+        lines, so that the last cost printed is the final summary's.
+        """
+        if not self.enabled or self._closed:
+            return
+        fields = {k: _fmt(v) for k, v in metrics.items()}
+        self.write(f"final after {iterations} iterations " + " ".join(f"{k}={v}" for k, v in fields.items()))
+
     def write(self, message: str) -> None:
         """Print a message without breaking the bar."""
         if not self.enabled:

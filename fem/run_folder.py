@@ -14,20 +14,32 @@
 * ``convergence.png`` and ``design.png``.
 
 Every file is written atomically.
+
+:class:`RunFolder` guards a folder before a run writes into it: a folder whose
+recorded scene, settings or initial design (``config.json``, written when the
+run starts) differ from the new run's is refused, naming the keys that differ,
+unless the caller asks to overwrite it; the same run resumes (``max_iter`` may
+grow: the run continues to the new cap); a folder the run could not even
+start in is removed again.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import json
 import platform
 import sys
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from fem.analysis import Model
+from fem.errors import FemError
 from fem.geometry.voxels import material_occupancy
-from fem.io import append_csv_row, atomic_save_npz, atomic_write_json, json_safe
+from fem.io import append_csv_row, atomic_save_npz, atomic_write_json, json_safe, read_npz, to_jsonable
 from fem.plots import plot_convergence, plot_design_slices
 from fem.sealing import check_sealing
 from fem.vtk import write_grid_vti
@@ -108,7 +120,7 @@ def write_run(out_dir: str | Path, model: Model, design, settings, x_init: np.nd
     closing = scene.output.closing_sign if scene.output is not None else 1.0
     names = [m.material.name for m in scene.materials]
     atomic_write_json(out / "config.json", {
-        "scene": scene.raw, "settings": settings.as_dict(), "cost": design.cost.parameters(),
+        **run_record(scene, settings, x_init), "cost": design.cost.parameters(),
     })
     pressure = ev.p if ev.p.size else np.zeros(g.n_nodes)
     atomic_save_npz(out / "design.npz", x=fields(design.x), r=fields(ev.r), material_map=mat_map,
@@ -120,7 +132,7 @@ def write_run(out_dir: str | Path, model: Model, design, settings, x_init: np.nd
         header = list(design.history[0])
         for row in design.history:
             append_csv_row(hist, header, row)
-        plot_convergence(design.history, out / "convergence.png", title=f"{scene.name}: {design.status}")
+        plot_convergence(design.history, out / "convergence.png", title=convergence_title(scene.name, design))
     disp = ev.u.reshape(g.n_nodes, g.dim)
     cell = {f"r_{n}": g.to_field(v) for n, v in zip(names, ev.r, strict=True)}
     cell["material"] = mat_map
@@ -144,3 +156,175 @@ def write_run(out_dir: str | Path, model: Model, design, settings, x_init: np.nd
     }
     atomic_write_json(out / "result.json", json_safe(result))  # a run that failed at once has a NaN cost
     return out
+
+
+#: What each status means, for titles and messages.
+STATUS_WORDS = {
+    "converged": "converged",
+    "max_iter": "stopped at the iteration cap",
+    "stalled": "stalled (the cost stopped improving)",
+    "diverged": "diverged (the cost kept rising)",
+    "failed": "failed",
+}
+
+#: The files a run leaves in its folder (:func:`write_run`) and the checkpoint; ``--overwrite`` removes these only.
+RUN_FILES = ("config.json", "result.json", "design.npz", "history.csv", "design.vti", "convergence.png",
+             "design.png", "checkpoint.npz")
+
+
+def convergence_title(scene_name: str, design) -> str:
+    """``'gripper, cost lin (n = 2): stopped at the iteration cap after 200 iterations'``."""
+    cost = design.cost
+    words = STATUS_WORDS.get(design.status, design.status)
+    return f"{scene_name}, cost {cost.kind} (n = {cost.n:g}): {words} after {design.iterations} iterations"
+
+
+def design_digest(x: np.ndarray) -> str:
+    """A short hash of a design's variables (float64, shape ``(m, nel)``): which start a run took."""
+    arr = np.ascontiguousarray(np.asarray(x, dtype=float))
+    h = hashlib.sha256(str(arr.shape).encode())
+    h.update(arr.tobytes())
+    return h.hexdigest()[:16]
+
+
+def run_record(scene, settings, x_init: np.ndarray) -> dict:
+    """What identifies a run: the scene's dictionary, the settings and the initial design's digest."""
+    return {"scene": scene.raw, "settings": settings.as_dict(),
+            "initial_design": {"sha256": design_digest(x_init), "shape": list(np.shape(x_init))}}
+
+
+def _differences(old: Any, new: Any, key: str, out: list[tuple[str, Any, Any]]) -> None:
+    if isinstance(old, dict) and isinstance(new, dict):
+        for k in sorted(set(old) | set(new)):
+            _differences(old.get(k, "<absent>"), new.get(k, "<absent>"), f"{key}.{k}" if key else k, out)
+    elif old != new:
+        out.append((key, old, new))
+
+
+def _short(value: Any) -> str:
+    text = json.dumps(value) if not isinstance(value, str) or value == "<absent>" else repr(value)
+    text = text if value != "<absent>" else "absent"
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+class RunFolder:
+    """The folder a run writes to, guarded against overwriting another run.
+
+    Parameters
+    ----------
+    path : str or Path
+        The run folder (created by :meth:`start` if missing).
+    overwrite : bool
+        Replace a run of other settings (its :data:`RUN_FILES` are removed by :meth:`start`)
+        instead of refusing it.
+    option : str
+        How the folder is named in messages (the command's option).
+    """
+
+    def __init__(self, path: str | Path, overwrite: bool = False, option: str = "--out") -> None:
+        self.path = Path(path)
+        self.overwrite = overwrite
+        self.option = option
+        self.created: list[Path] = []
+        self.started = False
+        if self.path.exists() and not self.path.is_dir():
+            raise FemError(f"{option} {self.path} is a file, not a folder; give a folder for the run")
+
+    def recorded(self) -> dict | None:
+        """The recorded ``config.json``, or None when there is none (a new folder)."""
+        cfg = self.path / "config.json"
+        if not cfg.is_file():
+            return None
+        try:
+            data = json.loads(cfg.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise FemError(f"{cfg} cannot be read ({type(exc).__name__}: {exc}), so it is unknown which run the "
+                           f"folder holds; give a new {self.option}, or --overwrite to replace it") from None
+        if not isinstance(data, dict):
+            raise FemError(f"{cfg} is not a run's config (not a JSON object); give a new {self.option}, or "
+                           "--overwrite to replace it")
+        return data
+
+    def check(self, scene, settings, x_init: np.ndarray | None = None) -> None:
+        """Refuse a folder that holds another run (scene, settings but ``max_iter``, initial design).
+
+        ``x_init`` None skips the initial design (call again with it once it is known). With
+        ``overwrite`` nothing is refused.
+        """
+        if self.overwrite or not self.path.is_dir():
+            return
+        recorded = self.recorded()
+        new = to_jsonable(run_record(scene, settings, x_init if x_init is not None else np.zeros(0)))
+        new = json.loads(json.dumps(new))
+        diffs: list[tuple[str, Any, Any]] = []
+        if recorded is not None:
+            old = {k: recorded.get(k, "<absent>") for k in ("scene", "settings")}
+            _differences(old, {"scene": new["scene"], "settings": new["settings"]}, "", diffs)
+            diffs = [d for d in diffs if d[0] != "settings.max_iter"]  # a larger cap continues the run
+            if x_init is not None and isinstance(recorded.get("initial_design"), dict):
+                if recorded["initial_design"].get("sha256") != new["initial_design"]["sha256"]:
+                    diffs.append(("initial_design", "the recorded start", "another start (--init)"))
+        if diffs:
+            listed = ", ".join(f"{k} ({_short(a)} -> {_short(b)})" for k, a, b in diffs[:6])
+            more = f" and {len(diffs) - 6} more" if len(diffs) > 6 else ""
+            raise FemError(f"run folder {self.path} holds another run: {listed}{more} differ; give a new "
+                           f"{self.option} for this run, or add --overwrite to replace that one")
+        ckpt = self.path / "checkpoint.npz"
+        if x_init is not None and settings.optimizer == "mma" and ckpt.is_file():
+            from fem.optimize import CORRUPT_CHECKPOINT_FIX, _fingerprint
+
+            stored = str(read_npz(ckpt, "checkpoint", ["fingerprint"], fix=CORRUPT_CHECKPOINT_FIX)["fingerprint"])
+            if stored != _fingerprint(scene, settings, np.asarray(x_init, dtype=float)):
+                raise FemError(f"run folder {self.path} holds the checkpoint of another run (other scene, settings "
+                               f"or initial design); give a new {self.option} for this run, or add --overwrite "
+                               "to replace that one")
+
+    def finished_result(self, settings) -> dict | None:
+        """``result.json`` of a finished run that ``settings`` would not continue, else None.
+
+        A run continues when it stopped at a smaller iteration cap than ``settings.max_iter``;
+        NLopt runs keep no checkpoint and always run again.
+        """
+        ckpt, res = self.path / "checkpoint.npz", self.path / "result.json"
+        if settings.optimizer != "mma" or not (ckpt.is_file() and res.is_file()):
+            return None
+        from fem.optimize import CORRUPT_CHECKPOINT_FIX
+
+        data = read_npz(ckpt, "checkpoint", ["finished", "iteration"], fix=CORRUPT_CHECKPOINT_FIX)
+        finished = json.loads(str(data["finished"]))
+        if not finished or (finished[0] == "max_iter" and int(data["iteration"]) < settings.max_iter):
+            return None
+        try:
+            return json.loads(res.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            return None  # a damaged result: write it again
+
+    def start(self, scene, settings, x_init: np.ndarray) -> None:
+        """Create the folder (remembering what was created), clear it with ``overwrite``, record the run."""
+        missing = []
+        p = self.path
+        while not p.exists():
+            missing.append(p)
+            if p.parent == p:
+                break
+            p = p.parent
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.created = list(missing)  # deepest first
+        if self.overwrite:
+            for name in RUN_FILES:
+                (self.path / name).unlink(missing_ok=True)
+        self.started = True
+        atomic_write_json(self.path / "config.json", run_record(scene, settings, x_init))
+
+    def discard(self) -> None:
+        """Undo :meth:`start` for a run that could not start: no checkpoint and no result yet.
+
+        Removes the ``config.json`` it wrote and the folders it created, if they are empty now.
+        """
+        if not self.started or any((self.path / n).exists() for n in ("checkpoint.npz", "result.json")):
+            return
+        with contextlib.suppress(OSError):
+            (self.path / "config.json").unlink(missing_ok=True)
+        for folder in self.created:
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # only when empty

@@ -10,6 +10,7 @@ ignored. See ``experiments/scenes/*.toml`` for annotated examples.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,31 @@ from fem.materials import LIBRARY, Material, SimpInterpolation
 from fem.selectors import Selector, parse_selector
 
 COMPONENTS = {2: ("x", "z"), 3: ("x", "y", "z")}
+
+#: Magnitudes no scene field may exceed (any unit of the project: mm, N, MPa): beyond it a value is a typo.
+ABSURD = 1e12
+
+#: Ranges of fields with a physical scale, ``key -> (low, high, what a sensible value is)`` (both ends allowed
+#: where the field's own check allows them).
+RANGES: dict[str, tuple[float, float, str]] = {
+    "value_MPa": (-1e3, 1e3, "a gauge pressure in MPa (vacuum grippers: about -1e-4 to -0.1)"),
+    "youngs_modulus_MPa": (0.0, 1e7, "a modulus in MPa (elastomers: 0.1 to 100)"),
+    "force_N": (-1e9, 1e9, "a force per node in N"),
+    "element_size_mm": (0.0, 1e6, "an element edge in mm"),
+    "thickness_mm": (0.0, 1e6, "a thickness in mm"),
+    "spring_N_per_mm": (0.0, 1e9, "a stiffness in N/mm"),
+}
+
+
+def _check_number(key: str, value: float) -> float:
+    """``value`` if finite and of a sane magnitude for ``key`` (its last dotted part picks :data:`RANGES`)."""
+    if not math.isfinite(value):
+        raise FemError(f"{key} = {value!r} is not a finite number; give a finite value")
+    field_name = key.rsplit(".", 1)[-1].split("[", 1)[0]
+    low, high, what = RANGES.get(field_name, (-ABSURD, ABSURD, "a number"))
+    if not low <= value <= high:
+        raise FemError(f"{key} = {value!r} is out of range: expected {what}, between {low:g} and {high:g}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -154,6 +180,8 @@ class _Table:
         if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
             names = " or ".join(k.__name__ for k in kinds)
             raise FemError(f"{self.key(name)} must be {names}, got {value!r}")
+        if isinstance(value, float):
+            _check_number(self.key(name), value)
         if check is not None and not check(value):
             raise FemError(f"{self.key(name)} = {value!r} is invalid{': ' + hint if hint else ''}")
         return value
@@ -190,7 +218,7 @@ def _floats(t: _Table, name: str, n: int | None = None, default: Any = ...) -> t
         raise FemError(f"{t.key(name)} must be a list of numbers, got {value!r}")
     if n is not None and len(value) != n:
         raise FemError(f"{t.key(name)} needs {n} numbers, got {len(value)}")
-    return tuple(float(v) for v in value)
+    return tuple(_check_number(f"{t.key(name)}[{i}]", float(v)) for i, v in enumerate(value))
 
 
 def _selector(t: _Table, grid: Grid, name: str = "where") -> Selector:
@@ -231,6 +259,8 @@ def scene_from_dict(data: dict) -> Scene:
         raise FemError(f"grid.element_size_mm must be positive, got {list(h)}")
     g.finish()
     grid = Grid(tuple(shape), h)
+    # before any node array is built (the selectors below need them): refuse what cannot fit in memory
+    grid.check_memory(darcy="darcy" in data, where="grid.shape")
 
     el = top.table("elasticity", required=True)
     formulation = el.get("formulation", str, "solid" if dim == 3 else "plane_stress",

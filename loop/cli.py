@@ -7,6 +7,7 @@ line on stderr and a non-zero exit code, never a traceback.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import json
 import sys
@@ -37,6 +38,7 @@ def load_design_file(path: str | Path, n_materials: int, option: str = "--design
 def cmd_analyze(args: argparse.Namespace) -> int:
     """One analysis at the scene's initial design (or the given one)."""
     from fem.analysis import Model
+    from fem.io import json_safe
     from fem.scene import load_scene
 
     scene = load_scene(args.scene)
@@ -45,7 +47,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     ev = model.evaluate(x, gradients=("strain_energy", "output_displacement") if args.gradients else ())
     out = {"scene": scene.name, "n_elements": scene.grid.n_elements, "n_dofs": scene.grid.n_dofs, **ev.summary()}
     if args.json:
-        print(json.dumps(out, indent=2))
+        print(json.dumps(json_safe(out), indent=2, allow_nan=False))  # JSON has no NaN: a missing value is null
     else:
         print(f"scene {scene.name}: {scene.grid.n_elements} elements, {scene.grid.n_dofs} dofs")
         print(f"  strain energy SE      {ev.strain_energy_mJ:.6e} mJ")
@@ -59,10 +61,13 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     return 0 if ev.converged else 1
 
 
-def load_settings(path: str | None, overrides: dict, defaults: dict | None = None):
-    """Optimiser settings: ``defaults`` (a fidelity level's), a TOML file's ``[optimize]`` table, then overrides."""
+def load_settings(path: str | None, overrides: dict, defaults: dict | None = None, scene=None):
+    """Optimiser settings: ``defaults`` (a fidelity level's), a TOML file's ``[optimize]`` table, then overrides.
+
+    Without a cost anywhere, ``scene`` picks it (:func:`fem.optimize.default_cost`).
+    """
     from fem.io import read_toml
-    from fem.optimize import Settings
+    from fem.optimize import Settings, default_cost
 
     table: dict = dict(defaults or {})
     if path is not None:
@@ -71,17 +76,38 @@ def load_settings(path: str | None, overrides: dict, defaults: dict | None = Non
         extra = sorted(set(data) - {"optimize"})
         if extra:
             raise FemError(f"--settings {p}: unknown table(s) {extra}; put the settings in [optimize]")
-        table.update(data.get("optimize", {}))
+        optimize_table = data.get("optimize", {})
+        if not isinstance(optimize_table, dict):
+            raise FemError(f"--settings {p}: optimize must be a table ([optimize])")
+        table.update(optimize_table)
     table.update({k: v for k, v in overrides.items() if v is not None})
+    if "cost" not in table and scene is not None:
+        table["cost"] = default_cost(scene)
     return Settings.from_dict(table)
+
+
+#: Statuses of a run that found a design (exit 0); the others exit 1.
+GOOD_STATUSES = ("converged", "max_iter", "stalled")
+
+
+def _print_run(status: str, reason: str, cost, initial, iterations: int, seconds: float, se, d, el,
+               out: Path) -> None:
+    def num(v) -> str:
+        return "n/a" if v is None else f"{v:.6g}"
+
+    print(f"{status}: {reason}")
+    print(f"  cost {num(cost)} (initial {num(initial)}) after {iterations} iterations, {seconds:.1f} s")
+    print(f"  SE {num(se)} mJ, D {num(d)} mm, EL {num(el)}")
+    print(f"  run folder: {out}")
 
 
 def cmd_optimize(args: argparse.Namespace) -> int:
     """Optimise a scene's design and write the run folder."""
     from fem.analysis import Model
     from fem.optimize import optimize
-    from fem.run_folder import write_run
+    from fem.run_folder import RunFolder, write_run
     from fem.scene import load_scene
+    from loop.defaults import under_runs
 
     scene = load_scene(args.scene)
     defaults = {}
@@ -91,7 +117,10 @@ def cmd_optimize(args: argparse.Namespace) -> int:
         setup = level(args.level, scene)
         scene, defaults = setup.scene, {"max_iter": setup.level.max_iter}
     settings = load_settings(args.settings, {"cost": args.cost, "n": args.n, "max_iter": args.max_iter,
-                                             "move": args.move, "optimizer": args.optimizer}, defaults)
+                                             "move": args.move, "optimizer": args.optimizer}, defaults, scene)
+    out = Path(args.out) if args.out else under_runs(scene.name)
+    folder = RunFolder(out, overwrite=args.overwrite)
+    folder.check(scene, settings)  # another run's folder is refused before the model is built
     model = Model(scene)
     x0 = scene.uniform_design() if args.init is None else load_design_file(args.init, scene.n_materials, "--init")
     if args.level is not None and x0.shape[1:] != scene.grid.shape and x0.ndim in (3, 4):
@@ -100,17 +129,27 @@ def cmd_optimize(args: argparse.Namespace) -> int:
         print(f"--init {args.init}: resampled from grid {x0.shape[1:]} to the level's {scene.grid.shape}")
         x0 = resample_design(x0, x0.shape[1:], scene.grid)
     x0 = model.check_design(x0, f"--init {args.init}" if args.init else "initial design")
-    out = Path(args.out) if args.out else Path("runs") / scene.name
-    out.mkdir(parents=True, exist_ok=True)
-    design = optimize(scene, x0, settings, out_dir=out, model=model)
-    write_run(out, model, design, settings, x0)
+    folder.check(scene, settings, x0)
+    done = None if args.overwrite else folder.finished_result(settings)
+    if done is not None:
+        print(f"already finished: {out} holds this run ({done.get('iterations')} iterations); nothing to do "
+              "(a larger --max-iter continues a run stopped at its cap; --overwrite starts it over)")
+        _print_run(done.get("status", "?"), done.get("reason", ""), done.get("cost"), done.get("initial_cost"),
+                   int(done.get("iterations") or 0), float(done.get("seconds") or 0.0),
+                   done.get("strain_energy_mJ"), done.get("output_displacement_mm"), done.get("energy_loss"), out)
+        return 0 if done.get("status") in GOOD_STATUSES else 1
+    try:
+        folder.start(scene, settings, x0)
+        design = optimize(scene, x0, settings, out_dir=out, model=model)
+        write_run(out, model, design, settings, x0)
+    except BaseException:
+        folder.discard()  # a run that could not even start leaves no folder behind
+        raise
     ev = design.evaluation
-    print(f"{design.status}: {design.reason}")
-    print(f"  cost {design.cost_value:.6g} (initial {design.initial_cost:.6g}) after {design.iterations} "
-          f"iterations, {design.seconds:.1f} s")
-    print(f"  SE {ev.strain_energy_mJ:.6g} mJ, D {ev.output_displacement_mm:.6g} mm, EL {ev.energy_loss:.6g}")
-    print(f"  run folder: {out}")
-    return 0 if design.status in ("converged", "max_iter", "stalled") else 1
+    _print_run(design.status, design.reason, design.cost_value, design.initial_cost, design.iterations,
+               design.seconds, ev.strain_energy_mJ, None if scene.output is None else ev.output_displacement_mm,
+               ev.energy_loss, out)
+    return 0 if design.status in GOOD_STATUSES else 1
 
 
 #: Modules of :mod:`loop.commands` whose ``register(subparsers)`` adds more sub-commands.
@@ -133,9 +172,15 @@ def build_parser() -> argparse.ArgumentParser:
     start = p.add_mutually_exclusive_group()
     start.add_argument("--init", help="design.npz whose 'x' is the initial design")
     start.add_argument("--uniform", action="store_true", help="start from the scene's uniform design (default)")
-    p.add_argument("--out", help="run folder (default runs/<scene name>)")
+    p.add_argument("--out", help="run folder (default runs/<scene name> under the current folder); the same "
+                                 "run resumes there, a folder holding a run of another scene, settings or start "
+                                 "is refused (see --overwrite)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run in --out even if its scene or settings differ (its run files are removed)")
     p.add_argument("--settings", help="TOML file with an [optimize] table")
-    p.add_argument("--cost", choices=("compliance", "unpen", "lin", "exp"))
+    p.add_argument("--cost", choices=("compliance", "unpen", "lin", "exp"),
+                   help="cost function; by default it follows the scene: 'lin' with an [output] edge and a "
+                        "[darcy] model, 'unpen' with an output but no Darcy model, 'compliance' without an output")
     p.add_argument("--n", type=float, help="strain-energy exponent of the cost")
     p.add_argument("--max-iter", type=int, dest="max_iter")
     p.add_argument("--move", type=float, help="MMA move limit in (0, 1]")
@@ -148,6 +193,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _os_hint(exc: OSError) -> str:
+    """What to do about an :class:`OSError`, by its errno."""
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return "; free some space or write to another folder"
+    if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return "; the folder is not writable: choose another output folder"
+    return ""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -156,6 +210,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         return func(args)
     except USER_ERRORS as exc:
         print(f"gripforge {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # last resort: a read-only or full folder, a vanished file
+        from fem.io import describe_os_error
+
+        print(f"gripforge {args.command}: error: {describe_os_error(exc)}{_os_hint(exc)}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print(f"gripforge {args.command}: error: out of memory; use a coarser grid or a smaller problem",
+              file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"gripforge {args.command}: interrupted", file=sys.stderr)
