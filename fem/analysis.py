@@ -12,7 +12,7 @@ variable) the analysis computes, in order:
    ``D = l^T u`` (mm; ``l`` averages the output nodes' displacement along
    the output direction), ``EL`` and the volume fractions ``mean(r_k)``;
 5. their gradients with respect to ``x``, by the adjoint method with the
-   design-dependent load terms (shared/METHOD.md section 3):
+   design-dependent load terms (docs/method.md, section 8):
 
 .. math::
 

@@ -48,7 +48,7 @@ class Material:
     elongation_at_break_percent: float | None = None
 
 
-#: The paper's Table 2 (moduli fitted to tensile tests) and the other blends of METHOD.md.
+#: The paper's Table 2 (moduli fitted to tensile tests) and the other blends (docs/method.md, section 2).
 LIBRARY: dict[str, Material] = {
     m.name: m
     for m in (

@@ -2,7 +2,7 @@
 
 Stores (:func:`open_artifact_store`):
 
-* a folder path (``/shared/gripforge/artifacts``): ``optuna.artifacts.FileSystemArtifactStore``,
+* a folder path (``/mnt/gripforge/artifacts``): ``optuna.artifacts.FileSystemArtifactStore``,
   for a filesystem every machine mounts (NFS, CephFS, ...);
 * ``s3://BUCKET``: ``optuna.artifacts.Boto3ArtifactStore`` for S3 and S3-compatible services (MinIO, Ceph RGW);
   only when ``boto3`` is installed (it is not a dependency); the endpoint and keys come from boto3's own

@@ -1,4 +1,4 @@
-"""The paper's cost functions (shared/METHOD.md section 4): values, gradients, automatic parameters, errors.
+"""The paper's cost functions (docs/method.md, section 9): values, gradients, automatic parameters, errors.
 
 Gradients are checked against central finite differences of the *full* cost, every term through a fresh
 analysis of :class:`fem.analysis.Model` (exact double-precision factors, as in ``tests/fem/scenes.py``).
@@ -54,7 +54,7 @@ def test_cost_value_and_gradient_match_central_differences(fd_model: Model, kind
     value, grad = cost.value_and_gradient(ev)
     assert grad.shape == x.shape
 
-    # the value is the formula of METHOD.md section 4 on the analysis' numbers
+    # the value is the formula of docs/method.md, section 9 on the analysis' numbers
     delta = CLOSING * ev.output_displacement_mm
     assert delta > 0, "the test design should close the gripper"
     expected = -delta / ev.strain_energy_mJ ** (1.0 / n)
@@ -307,7 +307,7 @@ def test_exp_larger_E_id_with_fixed_A_B_is_a_weaker_penalty() -> None:
 
 
 def test_larger_n_gives_a_design_with_more_strain_energy_and_closing() -> None:
-    """n = 1 rewards transmitting little load (METHOD.md section 4); n = 4 rewards carrying more."""
+    """n = 1 rewards transmitting little load (docs/method.md, section 9); n = 4 rewards carrying more."""
     low, high = _run("unpen", n=1.0), _run("unpen", n=4.0)
     se_low, se_high = low.evaluation.strain_energy_mJ, high.evaluation.strain_energy_mJ
     d_low = CLOSING * low.evaluation.output_displacement_mm

@@ -401,7 +401,7 @@ def test_linear_results_scale_exactly_with_the_pressure(dim: int) -> None:
 
 @pytest.mark.parametrize("n", [0.25, 1.0, 2.0, 8.0])
 def test_unpenalised_cost_scales_as_pressure_to_the_one_minus_two_over_n(n: float) -> None:
-    """phi_unpen = -delta / SE^(1/n) ~ P^(1 - 2/n) (METHOD.md section 4); n = 2 is load invariant."""
+    """phi_unpen = -delta / SE^(1/n) ~ P^(1 - 2/n) (docs/method.md, section 9); n = 2 is load invariant."""
     phi = {}
     for P in (1e-6, 1e-1):
         d = _gripper(2, shape=[12, 10])
@@ -664,7 +664,7 @@ def test_amg_on_crisp_design_converges_or_says_not_converged(dim: int, which: st
         assert _finite(ev) and _honest(ev), ev.reason
         amg_solves = [s for s in ev.solves if s["method"] == "amg"]
         assert amg_solves and all(s["iterations"] <= maxiter for s in amg_solves)
-        if maxiter == 3 and which == "elastic":  # the hard case of METHOD.md section 9
+        if maxiter == 3 and which == "elastic":  # 3 AMG iterations cannot reach the tolerance on the elastic system
             assert not ev.converged and "above tolerance" in ev.reason
         if maxiter == 300:
             assert ev.converged, ev.reason

@@ -1,4 +1,4 @@
-"""Adjoint gradients against central finite differences (shared/METHOD.md section 3)."""
+"""Adjoint gradients against central finite differences (docs/method.md, section 8)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The material library and the cascading multi-material SIMP law (fem.materials, METHOD.md section 1)."""
+"""The material library and the cascading multi-material SIMP law (fem.materials, docs/method.md, section 2)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ THREE = ("A-30", "A-85", "A-95")
 
 
 def _cascade(r: np.ndarray, moduli: tuple[float, ...], emin: float, p: float) -> np.ndarray:
-    """METHOD.md section 1 written out recursively from the outside in."""
+    """The cascade of docs/method.md, section 2, written out recursively from the outside in."""
 
     def m(k: int) -> np.ndarray:  # M_k for k = 1..m+1, with M_1 = E(r) and E_0 = emin
         if k == len(moduli) + 1:

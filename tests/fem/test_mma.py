@@ -14,7 +14,7 @@ from fem.mma_subproblem import Subproblem, _InteriorPoint, solve_subproblem
 from fem.nlopt_mma import NloptCCSA, _Evaluations
 from fem.optimizers import METHODS, minimize
 
-# --- the test problems of METHOD.md section 5 ----------------------------------------
+# --- the test problems of docs/peer-checks.md, section 3 ----------------------------------------
 SPHERE_CENTRES = np.array([[5.0, 2.0, 1.0], [3.0, 4.0, 3.0]])
 CANTILEVER_W = np.array([61.0, 37.0, 19.0, 7.0, 1.0])
 

@@ -1,4 +1,4 @@
-"""The three peer first-iteration values of shared/REFERENCE.md, through `gripforge analyze`."""
+"""The three peer first-iteration values of docs/peer-checks.md, section 1, through `gripforge analyze`."""
 
 from __future__ import annotations
 
