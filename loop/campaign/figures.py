@@ -58,6 +58,13 @@ def save_png(fig: Any, path: Path, dpi: int = 100) -> Path:
     return atomic_write_bytes(path, buf.getvalue())
 
 
+def _ticks(ax: Any) -> None:
+    """At most five ticks on the x axis (small forces have long tick labels)."""
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(5))
+
+
 def _finite(v: Any) -> float | None:
     return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
 
@@ -185,6 +192,7 @@ def history_figure(status: dict, series: dict | None = None) -> Any:
 def _mid_slice(root: Path, run_dir: str | None) -> tuple[np.ndarray | None, tuple[float, float], list[str], str]:
     """The mid-y slice (x, z) of a run folder's material map, the element size (x, z), material names, a note."""
     import json
+    import zipfile
 
     if not run_dir:
         return None, (1.0, 1.0), [], "no run folder recorded"
@@ -195,7 +203,7 @@ def _mid_slice(root: Path, run_dir: str | None) -> tuple[np.ndarray | None, tupl
             names = [str(m) for m in data["materials"]] if "materials" in data.files else []
     except FileNotFoundError:
         return None, (1.0, 1.0), [], "no design.npz"
-    except (OSError, ValueError, KeyError) as exc:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
         return None, (1.0, 1.0), [], f"unreadable design.npz ({type(exc).__name__})"
     if mat.ndim not in (2, 3):
         return None, (1.0, 1.0), names, f"material map of shape {mat.shape}"
@@ -319,6 +327,7 @@ def scorer_figure(status: dict, series: dict | None = None) -> Any:
         for r in rounds:
             pts = [p for p in g["points"] if p["round"] == r]
             ax.scatter([p["score"] for p in pts], [p["measured_N"] for p in pts], s=24, label=f"round {r}")
+        _ticks(ax)
         ax.set_xlabel(f"score that chose the design ({g['unit']})\n{g['label']}", fontsize=7)
         ax.set_ylabel(f"measured {first} retention force (N)", fontsize=8)
         ax.set_title(f"{g['kind']}: {_rho(g['spearman'], g['n'])}", fontsize=9)
@@ -366,6 +375,7 @@ def pareto_figure(status: dict, series: dict | None = None) -> Any:
         ax.scatter([q["x"] for q in rest], [q["y"] for q in rest], c="0.6", s=20, label="tested")
         ax.plot([q["x"] for q in p["front"]], [q["y"] for q in p["front"]], "o-", c="C3",
                 label="Pareto front (measured)")
+        _ticks(ax)
         ax.set_xlabel(f"measured {p['x']} (N)")
         ax.set_ylabel(f"measured {p['y']} (N)")
         ax.grid(alpha=0.3)

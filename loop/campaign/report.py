@@ -195,7 +195,9 @@ def campaign_status(paths: CampaignPaths, trials: bool = False) -> dict[str, Any
 
         current = Registry(paths.registry).current()
     done = sum(r["status"] == "done" for r in out_rounds)
-    return {"name": config["name"], "mode": config["mode"], "folder": str(paths.root), "storage": spec,
+    from loop.campaign.secrets import redact
+
+    return {"name": config["name"], "mode": config["mode"], "folder": str(paths.root), "storage": redact(spec),
             "objectives": objectives, "rounds_planned": config["rounds"], "rounds_done": done,
             "rounds": out_rounds, "tested": tested, "best": ranked[:10], "surrogate_current": current,
             "study_names": sorted(n for n in names if n.startswith(config["name"] + "/"))}
