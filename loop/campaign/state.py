@@ -97,7 +97,11 @@ class CampaignPaths:
 
     def create(self) -> None:
         for folder in (self.root, self.designs, self.lab):
-            folder.mkdir(parents=True, exist_ok=True)
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:  # a file in the way, a read-only or full disk: one line naming the folder
+                raise LoopError(f"campaign folder {folder}: cannot create it ({exc.strerror or exc}); give the "
+                                "config another out, or free that path") from None
 
     def exists(self) -> bool:
         return self.config_file.is_file()
@@ -117,8 +121,12 @@ class CampaignPaths:
     def locked(self) -> Iterator[None]:
         """Hold the campaign lock (re-entrant within this object; other processes wait)."""
         if self._depth == 0:
-            self.root.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self.root / ".lock", os.O_CREAT | os.O_RDWR, 0o644)
+            try:
+                self.root.mkdir(parents=True, exist_ok=True)
+                fd = os.open(self.root / ".lock", os.O_CREAT | os.O_RDWR, 0o644)
+            except OSError as exc:
+                raise LoopError(f"campaign folder {self.root}: cannot take its lock ({exc.strerror or exc}); the "
+                                "folder must be writable") from None
             fcntl.flock(fd, fcntl.LOCK_EX)
             self._fd = fd
         self._depth += 1
@@ -138,7 +146,12 @@ class CampaignPaths:
         from loop.campaign.secrets import SECRET_HINT, url_secrets
 
         data = _read(self.config_file, "campaign config record")
-        storage = (data.get("config") or {}).get("storage") if isinstance(data, dict) else None
+        if not isinstance(data, dict) or not isinstance(data.get("config"), dict) or not all(
+                k in data["config"] for k in ("name", "mode", "rounds", "storage", "acquisition")):
+            raise LoopError(f"{self.config_file}: not a campaign config record (no 'config' object with name, mode, "
+                            "rounds, storage, acquisition); restore it from a backup, or rerun gripforge campaign "
+                            "run CONFIG after deleting it")
+        storage = data["config"].get("storage")
         if isinstance(storage, str) and url_secrets(storage):
             raise LoopError(f"{self.config_file}: config.storage holds a database password; delete it from there "
                             f"and from the campaign config, and {SECRET_HINT}")
@@ -151,6 +164,10 @@ class CampaignPaths:
         data = _read(self.rounds_file, "round records")
         if not isinstance(data, dict) or data.get("format") != FORMAT or not isinstance(data.get("rounds"), list):
             raise LoopError(f"{self.rounds_file}: not a round record of format {FORMAT}; restore it from a backup")
+        for i, rec in enumerate(data["rounds"], start=1):
+            if not isinstance(rec, dict) or rec.get("round") != i or rec.get("status") not in STEPS:
+                raise LoopError(f"{self.rounds_file}: round record {i} is damaged (it needs round = {i} and a status "
+                                f"in {list(STEPS)}); restore the file from a backup")
         return data["rounds"]
 
     def write_rounds(self, rounds: list[dict]) -> None:

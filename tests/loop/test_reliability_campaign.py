@@ -265,3 +265,26 @@ def test_campaign_status_json_is_valid_json_even_with_non_finite_values_recorded
     assert status["rounds"][0]["best_measured_N"] is None
     assert cli.main(["campaign", "status", str(folder)]) == 0  # the text form too
     assert "nan" not in capsys.readouterr().out.lower()
+
+
+# --- damaged records and a campaign folder that cannot be made: one line, not a traceback -----------------------------
+def test_damaged_campaign_records_are_one_line_naming_the_file(tmp_path, capsys):
+    folder = _started(tmp_path, records=[{"round": 1, "status": "trials"}])
+    config = (folder / "campaign.json").read_text()
+    damage = (("campaign.json", "[]"), ("campaign.json", '{"config": {"name": "tiny"}}'),
+              ("rounds.json", json.dumps({"format": FORMAT, "rounds": [{"status": "done"}]})),
+              ("rounds.json", json.dumps({"format": FORMAT, "rounds": ["done"]})))
+    for name, text in damage:
+        (folder / "campaign.json").write_text(config)
+        (folder / name).write_text(text)
+        rc = cli.main(["campaign", "status", str(folder)])
+        line = _one_line_error(capsys.readouterr().err)
+        assert rc == 2 and str(folder / name) in line and "backup" in line, (name, text, line)
+
+
+def test_a_campaign_folder_that_cannot_be_created_is_one_line(tmp_path, capsys):
+    (tmp_path / "blocker").write_text("a file where the campaigns' folder should be")
+    path = _config(tmp_path, top='out = "blocker"', edit=('out = "out"\n', ""))
+    rc = cli.main(["campaign", "run", str(path)])
+    line = _one_line_error(capsys.readouterr().err)
+    assert rc == 2 and str(tmp_path / "blocker" / "tiny") in line, line
