@@ -67,6 +67,15 @@ resolution), it is only 5-10 times cheaper per iteration. Finer 3D meshes
 resolve finer members that take longer to settle: 200 at 2 mm (the
 optimiser's default), 300 at 1 mm, where one iteration took over 14 minutes here (14 GB resident).
 
+Memory
+------
+Every scene is checked against the machine's memory before anything is built
+(:meth:`fem.grid.Grid.check_memory`). The estimate of the 1 mm level is about
+20 GB (11.5 GB of transient assembly triplets, a float64 Cholesky factor bounded
+at 14.6 GB, 3.2 GB for the Darcy problem; the run above measured 14 GB
+resident with a float32 factor): it loads on a 24 GB machine and is refused
+on smaller ones. The 2 mm level is estimated at 2.1 GB (1.57 GB measured).
+
 Pressure model
 --------------
 Every level keeps the Darcy model by default (``pressure='darcy'``): the
