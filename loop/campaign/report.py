@@ -88,7 +88,8 @@ def score_kind(scorer: dict | None, config: dict, level: str = "full") -> dict[s
     -------
     dict
         ``kind`` (``prior``, ``surrogate`` or None), ``scorer`` (the label trials record), ``quantity``,
-        ``unit``, ``short`` and ``label`` (one line each), and ``column``, the stem of its table columns.
+        ``unit``, ``short`` and ``label`` (one line each), and ``column``, its table column with ``{}`` for the
+        objective's name (``column.format("sphere")``).
     """
     acq = config.get("acquisition") or {}
     if not scorer or scorer.get("kind") not in ("prior", "surrogate"):
@@ -144,6 +145,7 @@ def campaign_status(paths: CampaignPaths, trials: bool = False) -> dict[str, Any
     import optuna
 
     from loop.campaign.config import resolve_storage
+    from loop.campaign.secrets import redact
     from loop.campaign.storage import open_storage, round_study_name
 
     config = paths.read_config()["config"]
@@ -195,8 +197,6 @@ def campaign_status(paths: CampaignPaths, trials: bool = False) -> dict[str, Any
 
         current = Registry(paths.registry).current()
     done = sum(r["status"] == "done" for r in out_rounds)
-    from loop.campaign.secrets import redact
-
     return {"name": config["name"], "mode": config["mode"], "folder": str(paths.root), "storage": redact(spec),
             "objectives": objectives, "rounds_planned": config["rounds"], "rounds_done": done,
             "rounds": out_rounds, "tested": tested, "best": ranked[:10], "surrogate_current": current,
@@ -265,6 +265,8 @@ def _summary(status: dict) -> list[str]:
     return lines
 
 
+FIGURE_TITLE = {"history": "History", "gallery": "Tested designs", "scorer": "Score against measured force",
+                "pareto": "Pareto front"}
 FIGURE_TEXT = {
     "history": "every screening trial's score per round (a panel per kind of score, in its units) and every tested "
                "design's measured force (N), with best-so-far lines",
@@ -287,7 +289,8 @@ def _markdown(status: dict, table: list[str], pngs: dict[str, str], ranking: dic
     report = [f"# Campaign {status['name']}", "", *_summary(status), ""]
     report += ["## Figures", ""]
     for key, name in pngs.items():
-        report += [f"### {key}: {FIGURE_TEXT[key]}", "", f"![{key}]({name})", ""]
+        report += [f"### {FIGURE_TITLE[key]}", "", FIGURE_TEXT[key][0].upper() + FIGURE_TEXT[key][1:] + ".", "",
+                   f"![{key}]({name})", ""]
         if key == "scorer":
             report += [f"How well the scorer ranked the tested designs by measured {ranking['objective']}:", "",
                        *(rho or ["- no tested design with a score and a measurement yet"]), ""]
