@@ -24,12 +24,13 @@ from fem.io import atomic_write_bytes
 
 __all__ = ["CONVERGENCE_METRICS", "material_map", "plot_convergence", "plot_design_slices"]
 
-#: Panels of :func:`plot_convergence`, top to bottom: history key and axis label.
+#: Panels of :func:`plot_convergence`, top to bottom: history key and axis label (strain energy in mJ,
+#: output displacement in mm; the energy loss is in the Darcy model's own units).
 CONVERGENCE_METRICS: tuple[tuple[str, str], ...] = (
     ("cost", "cost"),
-    ("SE", "strain energy SE (mJ)"),
-    ("D", "output displacement D (mm)"),
-    ("EL", "energy loss EL"),
+    ("SE", "SE (mJ)"),
+    ("D", "D (mm)"),
+    ("EL", "EL"),
     ("change", "max change"),
 )
 

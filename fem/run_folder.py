@@ -132,7 +132,11 @@ def write_run(out_dir: str | Path, model: Model, design, settings, x_init: np.nd
         header = list(design.history[0])
         for row in design.history:
             append_csv_row(hist, header, row)
-        plot_convergence(design.history, out / "convergence.png", title=convergence_title(scene.name, design))
+        # the rows hold the design each step began from; the last point is the design returned (the summary's)
+        final = {"iteration": design.iterations, "cost": design.cost_value, "SE": ev.strain_energy_mJ,
+                 "D": ev.output_displacement_mm, "EL": ev.energy_loss}
+        plot_convergence([*design.history, final], out / "convergence.png",
+                         title=convergence_title(scene.name, design))
     disp = ev.u.reshape(g.n_nodes, g.dim)
     cell = {f"r_{n}": g.to_field(v) for n, v in zip(names, ev.r, strict=True)}
     cell["material"] = mat_map
