@@ -563,7 +563,7 @@ def read_csv_rows(path: PathLike, convert: bool = True) -> list[dict[str, Any]]:
     path = Path(path)
     if not path.is_file():
         raise FemError(f"CSV file {path} does not exist; check the run folder")
-    text = path.read_text(encoding="utf-8")
+    text = read_text(path, "CSV file")
     if not text:
         return []
     if not text.endswith("\n"):

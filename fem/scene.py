@@ -252,7 +252,7 @@ def scene_from_dict(data: dict) -> Scene:
 
     g = top.table("grid", required=True)
     shape = g.get("shape", list, hint="elements per axis, e.g. [25, 25, 50]")
-    if len(shape) != dim or not all(isinstance(n, int) and n >= 1 for n in shape):
+    if len(shape) != dim or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in shape):
         raise FemError(f"grid.shape must be {dim} positive integers (elements along {COMPONENTS[dim]}), got {shape}")
     h = _floats(g, "element_size_mm", dim)
     if any(not v > 0 for v in h):

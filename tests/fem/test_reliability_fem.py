@@ -285,3 +285,19 @@ def test_run_folder_that_could_not_start_is_removed(tmp_path: Path) -> None:
     assert (tmp_path / "a" / "b" / "config.json").is_file()
     folder.discard()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_non_utf8_history_csv_is_one_femerror(tmp_path: Path) -> None:
+    from fem.io import read_csv_rows
+
+    path = tmp_path / "history.csv"
+    path.write_bytes(b"iteration,cost\n0,\xff\n")
+    with pytest.raises(FemError, match=r"history\.csv is not UTF-8"):
+        read_csv_rows(path)
+
+
+def test_boolean_grid_shape_is_refused() -> None:
+    d = _gripper()
+    d["grid"]["shape"] = [True, 8]
+    with pytest.raises(FemError, match="grid.shape"):
+        scene_from_dict(d)
