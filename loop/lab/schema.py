@@ -365,6 +365,9 @@ def read_log_file(path: str | Path) -> tuple[list[dict[str, Any]], list[str], in
     except OSError as exc:
         raise LoopError(f"log {path}: cannot read it ({exc.strerror or exc})") from None
     if size == 0:
+        if suffix in (".jsonl", ".ndjson"):
+            raise LoopError(f"log {path}: empty file (0 bytes), no grasp rows; a JSON-lines log has one object "
+                            "per grasp (datasets/README.md)")
         raise LoopError(f"log {path}: empty file (0 bytes), no header row; a log starts with the header "
                         f"{','.join(COLUMN_NAMES)} (datasets/README.md)")
     if suffix == ".csv":

@@ -317,12 +317,7 @@ class LogStore:
         self.root.mkdir(parents=True, exist_ok=True)
         me = {"pid": os.getpid(), "host": socket.gethostname(), "started": format_timestamp(datetime.now(UTC)),
               "token": uuid.uuid4().hex}
-        previous = self._acquire(me)
-        if previous is not None:
-            self._log(f"store {self.root}: took over the lock {self.lock_path} of import pid {previous['pid']} on "
-                      f"{previous.get('host') or 'this host'}"
-                      + (f" (started {previous['started']})" if previous.get("started") else "")
-                      + ", which is no longer running")
+        self._acquire(me)
         try:
             yield
         finally:
@@ -330,7 +325,10 @@ class LogStore:
                 self.lock_path.unlink(missing_ok=True)
 
     def _acquire(self, me: dict) -> dict | None:
-        """Take the lock for ``me``; returns the stale owner it took over, if any."""
+        """Take the lock for ``me``; returns the stale owner it took over, if any.
+
+        Removing a stale lock is said in one line (:attr:`_log`), also when another importer then
+        takes the freed lock first (this import is then refused, naming that importer)."""
         lock = self.lock_path
         for _ in range(8):
             if _create_lock(lock, me):
@@ -345,6 +343,10 @@ class LogStore:
                 if _read_owner(lock) != owner:
                     continue  # someone else took it over, or it was released: look again
                 lock.unlink(missing_ok=True)
+                self._log(f"store {self.root}: took over the lock {lock} of import pid {owner['pid']} on "
+                          f"{owner.get('host') or 'this host'}"
+                          + (f" (started {owner['started']})" if owner.get("started") else "")
+                          + ", which is no longer running")
                 if _create_lock(lock, me):
                     return owner
         raise LoopError(f"store {self.root}: could not take the lock {lock}: other imports keep taking it; "
