@@ -206,7 +206,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     files = status["files"]
     print(f"report of campaign {status['name']}: {len(status['tested'])} tested design(s) -> "
           f"{Path(files['json']).parent}")
-    for key in ("history", "pareto", "designs_md"):
+    for key in ("report_md", "history", "gallery", "scorer", "pareto", "designs_md"):
         if key in files:
             print(f"  {key}: {files[key]}")
     return 0
@@ -270,7 +270,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     w.set_defaults(func=cmd_worker)
 
     for name, func, text in (("status", cmd_status, "rounds, trials, best measured designs, surrogate version"),
-                             ("report", cmd_report, "history plot, Pareto front, the designs tested")):
+                             ("report", cmd_report, "figures: scores and measured forces per round, the tested designs, score "
+                              "against measured force (Spearman); a Pareto front only with two or more objectives; "
+                              "report.md and the designs table")):
         s = sub.add_parser(name, help=text)
         s.add_argument("name", metavar="NAME", help="campaign folder, config file, or name under --root")
         s.add_argument("--root", default=DEFAULT_ROOT,
