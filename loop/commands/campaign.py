@@ -269,10 +269,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     shared(w)
     w.set_defaults(func=cmd_worker)
 
+    report_help = ("figures: scores and measured forces per round, the tested designs, score against measured "
+                   "force (Spearman); a Pareto front only with two or more objectives; report.md and the designs table")
     for name, func, text in (("status", cmd_status, "rounds, trials, best measured designs, surrogate version"),
-                             ("report", cmd_report, "figures: scores and measured forces per round, the tested designs, score "
-                              "against measured force (Spearman); a Pareto front only with two or more objectives; "
-                              "report.md and the designs table")):
+                             ("report", cmd_report, report_help)):
         s = sub.add_parser(name, help=text)
         s.add_argument("name", metavar="NAME", help="campaign folder, config file, or name under --root")
         s.add_argument("--root", default=DEFAULT_ROOT,
