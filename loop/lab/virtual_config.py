@@ -20,6 +20,9 @@ from typing import Any
 
 from loop.errors import LoopError
 
+#: Largest value of a float setting: anything above is a unit slip or a typo, not a lab.
+_MAX_VALUE = 1e9
+
 __all__ = ["VirtualLabConfig", "load_config"]
 
 
@@ -160,13 +163,20 @@ class VirtualLabConfig:
                 raise LoopError(f"virtual_lab.{name} = {v!r} must be a finite number")
             if (name in positive and v <= 0) or v < 0:
                 raise LoopError(f"virtual_lab.{name} = {v} must be {'positive' if name in positive else '>= 0'}")
+            if v > _MAX_VALUE:
+                raise LoopError(f"virtual_lab.{name} = {v} is absurdly large (above {_MAX_VALUE:g}); check its units")
         if not isinstance(self.collapse_contact, bool):
             raise LoopError(f"virtual_lab.collapse_contact = {self.collapse_contact!r} must be true or false")
-        for name, lo in (("max_contact_nodes", 1), ("max_collapse_nodes", 1), ("pullout_steps", 1),
-                         ("relinearisations", 1)):
+        for name, lo, hi in (("max_contact_nodes", 1, 100_000), ("max_collapse_nodes", 1, 100_000),
+                             ("pullout_steps", 1, 10_000), ("relinearisations", 1, 100)):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-                raise LoopError(f"virtual_lab.{name} = {v!r} must be an integer >= {lo}")
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise LoopError(f"virtual_lab.{name} = {v!r} must be an integer in [{lo}, {hi}]")
+        from loop.lab.schema import ID_PATTERN
+
+        if not isinstance(self.rig_id, str) or not ID_PATTERN.fullmatch(self.rig_id):
+            raise LoopError(f"virtual_lab.rig_id = {self.rig_id!r}: use letters, digits and . _ : / - (the log's "
+                            "rig_id)")
         if not 0 < self.peak_strain_percentile <= 100:
             raise LoopError(f"virtual_lab.peak_strain_percentile = {self.peak_strain_percentile} must lie in (0, 100]")
         if self.torn_force_factor > 1:
@@ -191,13 +201,18 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> VirtualLabC
         if not p.is_file():
             raise LoopError(f"--config {p}: no such file")
         try:
-            data = tomllib.loads(p.read_text())
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError) as exc:
+            raise LoopError(f"--config {p}: cannot read it as UTF-8 text ({exc})") from None
         except tomllib.TOMLDecodeError as exc:
             raise LoopError(f"--config {p} is not valid TOML: {exc}") from None
         extra = sorted(set(data) - {"virtual_lab"})
         if extra:
             raise LoopError(f"--config {p}: unknown table(s) {extra}; put the parameters in [virtual_lab]")
-        values.update(data.get("virtual_lab", {}))
+        table = data.get("virtual_lab", {})
+        if not isinstance(table, dict):
+            raise LoopError(f"--config {p}: virtual_lab must be a table ([virtual_lab]), got {table!r}")
+        values.update(table)
     values.update(overrides)
     names = {f.name for f in fields(VirtualLabConfig)}
     unknown = sorted(set(values) - names)

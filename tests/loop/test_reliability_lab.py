@@ -466,3 +466,23 @@ def test_surrogate_json_output_is_valid_json_with_non_finite_numbers(tmp_path, m
     assert cli.main(argv + ([str(tmp_path)] if command == "predict" else [])) == 0
     data = _strict(capsys.readouterr().out)
     assert data["metrics"]["all"] == {"r2": None, "rmse_N": None}
+
+
+# --- the same classes in the virtual lab's config -----------------------------------------------------------------
+@pytest.mark.parametrize(("content", "needle"), [
+    (b"[virtual_lab]\nfriction_coefficient = 0.4 # \xff\n", "UTF-8"),
+    (b"virtual_lab = 3\n", "must be a table"),
+    (b"[virtual_lab]\nstiffness_scale = 1e300\n", "absurdly large"),
+    (b"[virtual_lab]\nmax_contact_nodes = 100000000\n", "max_contact_nodes"),
+    (b"[virtual_lab]\nrig_id = \"rig one\"\n", "rig_id"),
+])
+def test_a_bad_virtual_lab_config_is_one_line(tmp_path, monkeypatch, capsys, content, needle):
+    _lab(monkeypatch)
+    (tmp_path / "lab.toml").write_bytes(content)
+    plan = write_plan(tmp_path / "plan.csv", build_plan(["d1"], objects=["sphere"], repeats=1, poses="centre",
+                                                        durability_cycles=None))
+    _design(tmp_path / "runs" / "d1")
+    rc = cli.main(["lab", "emulate", str(plan), "--designs", str(tmp_path / "runs"), "--config",
+                   str(tmp_path / "lab.toml")])
+    _one_line_error(capsys, rc, needle)
+    assert not (tmp_path / "plan.log.parquet").exists()
