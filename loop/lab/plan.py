@@ -68,6 +68,8 @@ ROTATIONS_DEG = (0.0, 15.0, 30.0, 45.0)
 PLAN_COLUMNS = ("plan_id", "sequence", "design_id", "object", "pose_index", "dx_mm", "dy_mm", "tx_deg", "ty_deg",
                 "repeat", "cycle", "vacuum_kPa", "phase")
 PHASES = ("protocol", "durability")
+#: Most grasps per pose a plan asks for (the paper: 10).
+MAX_REPEATS = 1000
 
 
 @dataclass(frozen=True)
@@ -173,15 +175,17 @@ def build_plan(design_ids: Sequence[str], objects: Sequence[str] = ("sphere", "c
     unknown = [o for o in objects if o not in OBJECTS]
     if unknown or not objects or len(set(objects)) != len(objects):
         raise LoopError(f"--objects {','.join(objects)}: choose distinct objects from {sorted(OBJECTS)}")
-    if not (isinstance(repeats, int) and repeats >= 1):
-        raise LoopError(f"--repeats {repeats}: give a positive integer (the paper: 10)")
+    if not (isinstance(repeats, int) and 1 <= repeats <= MAX_REPEATS):
+        raise LoopError(f"--repeats {repeats}: give a positive integer up to {MAX_REPEATS} (the paper: 10)")
     lo, hi, hint = LIMITS["vacuum_kPa"]
     if not lo <= vacuum_kPa <= hi:
         raise LoopError(f"--vacuum-kPa {vacuum_kPa}: {hint}")
-    if durability_cycles is not None and durability_cycles < 1:
-        raise LoopError(f"--durability-cycles {durability_cycles}: give a positive cycle count, or --no-durability")
-    if start_cycle < 0:
-        raise LoopError(f"--start-cycle {start_cycle}: the cycle count cannot be negative")
+    max_cycle = int(LIMITS["cycle"][1])
+    if durability_cycles is not None and not 1 <= durability_cycles <= max_cycle:
+        raise LoopError(f"--durability-cycles {durability_cycles}: give a positive cycle count up to {max_cycle}, "
+                        "or --no-durability")
+    if not 0 <= start_cycle <= max_cycle:
+        raise LoopError(f"--start-cycle {start_cycle}: the cycle count lies in [0, {max_cycle}]")
     chosen = select_poses(poses)
     if plan_id is None:
         plan_id = "plan-" + _plan_digest({"designs": design_ids, "objects": objects, "repeats": repeats,

@@ -486,3 +486,15 @@ def test_a_bad_virtual_lab_config_is_one_line(tmp_path, monkeypatch, capsys, con
                    str(tmp_path / "lab.toml")])
     _one_line_error(capsys, rc, needle)
     assert not (tmp_path / "plan.log.parquet").exists()
+
+
+@pytest.mark.parametrize(("option", "value"), [("--repeats", "5000"), ("--start-cycle", "1000000000000"),
+                                               ("--durability-cycles", "1000000000000")])
+def test_absurd_plan_sizes_are_refused_at_once(tmp_path, monkeypatch, capsys, option, value):
+    """(5000 repeats of one pose stay small here; at the default 3 objects x 41 poses, 10^8 repeats would
+    take the machine's memory.)"""
+    _lab(monkeypatch)
+    rc = cli.main(["lab", "plan", "d1", "--objects", "sphere", "--poses", "centre", option, value,
+                   "--out", str(tmp_path / "p.csv")])
+    _one_line_error(capsys, rc, option)
+    assert not (tmp_path / "p.csv").exists()
