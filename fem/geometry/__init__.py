@@ -4,7 +4,9 @@ Pipeline (paper section 5, METHOD.md section 7)::
 
     variables --material_occupancy--> occupancy per material (nx, ny, nz) bool
               --cuboid_cover--> boxes [i0, j0, k0, i1, j1, k1) (voxel indices)
-              --boxes_to_mesh--> watertight trimesh in mm (optionally mirrored at x = 0)
+              --boxes_to_mesh--> watertight trimesh in mm (optionally mirrored at x = 0); parts that
+                 touch only along an edge or at a corner are taken apart (separate_sheets), so STL
+                 and 3MF files are 2-manifold with every vertex at its own position
               --write_stl / write_3mf / export_meshes--> files (atomic writes)
               --write_step--> multi-body STEP (optional extra ``step``)
 
@@ -30,6 +32,7 @@ _EXPORTS = {
     "occupancy_mesh": "meshes",
     "write_3mf": "meshes",
     "write_stl": "meshes",
+    "separate_sheets": "sheets",
     "StepUnavailableError": "step",
     "step_available": "step",
     "write_step": "step",

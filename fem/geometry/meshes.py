@@ -10,17 +10,20 @@ watertight. Vertices are then mapped to mm::
 
 so the volume of the mesh is ``n_voxels * hx * hy * hz`` up to rounding.
 manifold3d may triangulate a flat face with extra vertices inside it (off the
-lattice); faces stay axis-aligned and the surface area is the voxel solid's.
+lattice).
 
 A half model (grid starting at the symmetry plane x = 0) becomes the full
 gripper by one more union with its mirror image ``i -> -i`` (exact in index
 units); material touching the plane then fuses across it.
 
-Parts that touch only along an edge or at a corner are kept as separate
-sheets of the surface there (manifold3d duplicates the shared vertices), so
-the mesh is watertight and 2-manifold as built. Formats without topology (STL)
-lose that distinction; a reader that merges coincident vertices sees those
-edges shared by four triangles.
+Parts that touch only along an edge or at a corner are taken apart there
+(:func:`fem.geometry.sheets.separate_sheets`): every sheet of the surface gets
+its own vertex positions, moved 1e-3 voxels into its own part, and the volume
+is given back exactly through the neighbouring triangles. No two vertices
+share a position, so the mesh stays watertight and 2-manifold (every edge in
+two triangles, every vertex one fan) in formats without topology (STL) and in
+readers that merge coincident vertices (trimesh, slicers); STL and 3MF carry
+the same mesh. Away from such contacts faces stay on the lattice planes.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ import trimesh
 
 from fem.errors import FemError
 from fem.geometry.cuboids import cover_counts, cuboid_cover, mirror_boxes_x
+from fem.geometry.sheets import separate_sheets
 from fem.io import atomic_write_bytes
 
 __all__ = [
@@ -92,8 +96,9 @@ def boxes_to_mesh(
     Returns
     -------
     trimesh.Trimesh
-        Watertight, consistently wound, outward normals; empty when there are
-        no boxes.
+        Watertight and 2-manifold with no two vertices at one position,
+        consistently wound, outward normals, volume ``n_voxels * hx * hy * hz``;
+        empty when there are no boxes.
     """
     boxes = np.asarray(boxes, dtype=np.int64).reshape(-1, 6)
     hh, org = spacing(h), _origin(origin)
@@ -120,8 +125,12 @@ def boxes_to_mesh(
     n_voxels = _union_voxels(boxes)
     if not (np.isclose(solid.volume(), n_voxels, rtol=1e-9, atol=0.0)):
         raise RuntimeError(f"cuboid union has volume {solid.volume()} voxels, expected {n_voxels}")
+    v, f = separate_sheets(v, f)
+    index_mesh = trimesh.Trimesh(v, f, process=False)
+    if not np.isclose(index_mesh.volume, n_voxels, rtol=1e-9, atol=0.0):
+        raise RuntimeError(f"separated union has volume {index_mesh.volume} voxels, expected {n_voxels}")
     mesh = trimesh.Trimesh(org + v * hh, f, process=False)
-    if not (mesh.is_watertight and mesh.is_winding_consistent):
+    if not (mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0):
         raise RuntimeError("cuboid union is not watertight; please report this occupancy")
     return mesh
 

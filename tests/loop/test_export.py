@@ -93,7 +93,8 @@ def test_stl_volume_per_material_is_voxel_count_times_element_volume(tmp_path):
     for k, name in enumerate(NAMES, start=1):
         mesh = trimesh.load(tmp_path / "run" / "export" / f"design_{name}.stl")
         n = int((mat == k).sum())
-        assert mesh.volume == pytest.approx(n * ev, rel=1e-9)
+        # STL stores float32: vertices moved off an edge or corner where voxels touch round at ~1e-7 (issue 17)
+        assert mesh.volume == pytest.approx(n * ev, rel=1e-6)
         assert report.materials[k - 1].n_voxels == n and report.materials[k - 1].volume_mm3 == pytest.approx(n * ev)
         assert report.materials[k - 1].exact and 1 <= report.materials[k - 1].n_boxes <= n
 
