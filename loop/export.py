@@ -39,7 +39,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from fem.io import read_npz_array
+from fem.errors import FemError
+from fem.io import describe_os_error, read_npz_array, read_text
 from loop.errors import LoopError
 
 if TYPE_CHECKING:  # the scene (scipy) loads with the first run folder, not with the command line
@@ -80,7 +81,7 @@ def load_run(run_dir: str | os.PathLike[str]) -> RunDesign:
         if not p.is_file():
             raise LoopError(f"{p} is missing; {run} is not a finished run folder (run the optimisation first)")
     try:
-        config = json.loads(cfg_path.read_text())
+        config = json.loads(read_text(cfg_path, "run configuration"))
     except json.JSONDecodeError as exc:
         raise LoopError(f"{cfg_path} is not valid JSON ({exc}); rerun the optimisation") from None
     if not isinstance(config, dict) or not isinstance(config.get("scene"), dict):
@@ -236,23 +237,57 @@ def export_run(
             boxes[name] = b
             meshes[name] = boxes_to_mesh(b, h, origin, mirror_x=full)
     files: dict[str, list[Path]] = {}
+    created = _make_folder(out)
+    planned = [out / f"{stem}_{name}.stl" for name in meshes] if "stl" in formats else []
+    planned += [out / f"{stem}.{fmt}" for fmt in ("3mf", "step", "vti") if fmt in formats]
+    planned.append(out / f"{stem}_export.json")
+    existed = {p for p in planned if p.exists()}
+    try:
+        if "stl" in formats:
+            files["stl"] = [write_stl(m, out / f"{stem}_{name}.stl") for name, m in meshes.items()]
+        if "3mf" in formats:
+            files["3mf"] = [write_3mf(meshes, out / f"{stem}.3mf")]
+        if "step" in formats:
+            from fem.geometry import write_step
+
+            files["step"] = [write_step(boxes, out / f"{stem}.step", h, origin, mirror_x=full)]
+        if "vti" in formats:
+            files["vti"] = [_write_vti(out / f"{stem}.vti", design, threshold, full)]
+        report = ExportReport(Path(run_dir), out, full, tuple(reports), files)
+        _write_report(out / f"{stem}_export.json", report, threshold, seed)
+    except (OSError, FemError) as exc:
+        # every file is written atomically; take back the new ones of this export so no partial set is left
+        for p in planned:
+            if p not in existed:
+                p.unlink(missing_ok=True)
+        _remove_empty(created)
+        why = describe_os_error(exc) if isinstance(exc, OSError) else str(exc)
+        raise LoopError(f"--out {out}: cannot write the export ({why}); free space or choose a writable --out "
+                        "(nothing new was left there)") from None
+    return report
+
+
+def _make_folder(out: Path) -> list[Path]:
+    """Create ``out`` and its missing parents; return the folders created, deepest first."""
+    missing = [p for p in [out, *out.parents] if not p.exists()]
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise LoopError(f"--out {out}: cannot create the folder ({exc.strerror})") from None
-    if "stl" in formats:
-        files["stl"] = [write_stl(m, out / f"{stem}_{name}.stl") for name, m in meshes.items()]
-    if "3mf" in formats:
-        files["3mf"] = [write_3mf(meshes, out / f"{stem}.3mf")]
-    if "step" in formats:
-        from fem.geometry import write_step
+        _remove_empty(missing)
+        raise LoopError(f"--out {out}: cannot create the folder ({describe_os_error(exc)}); "
+                        "choose a writable --out") from None
+    if not out.is_dir():
+        raise LoopError(f"--out {out} is a file; choose a folder")
+    return missing
 
-        files["step"] = [write_step(boxes, out / f"{stem}.step", h, origin, mirror_x=full)]
-    if "vti" in formats:
-        files["vti"] = [_write_vti(out / f"{stem}.vti", design, threshold, full)]
-    report = ExportReport(Path(run_dir), out, full, tuple(reports), files)
-    _write_report(out / f"{stem}_export.json", report, threshold, seed)
-    return report
+
+def _remove_empty(folders: list[Path]) -> None:
+    """Remove the folders an export created, deepest first, where they are still empty."""
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:
+            return
 
 
 def _write_report(path: Path, report: ExportReport, threshold: float, seed: int) -> None:
