@@ -1,0 +1,337 @@
+"""A smoke test for every runnable script under ``experiments/``: tiny arguments, a subprocess, what it promises.
+
+Each script runs as ``sys.executable SCRIPT ARGS`` from the repository root with its output under a
+temporary folder, and must exit 0 and print or write what its docstring promises (JSON with its keys,
+report files). The scenes are the tests' miniature gripper (240 hexes) or the campaign tests' coarse
+grippers, so that a refactor that breaks a script fails here rather than at the next benchmark. A script
+that no test below runs fails :func:`test_every_experiment_script_has_a_smoke_test`.
+
+The scripts are single-threaded (one BLAS thread each), so the module starts the selected ones
+``SMOKE_WORKERS`` at a time (the machine's cores, at most 4) as soon as the first test asks, and each test
+checks its own script's outcome.
+
+``bench/campaign_workers.py`` needs a PostgreSQL server, as ``tests/loop/test_campaign_postgres.py`` does:
+``eval "$(.ci/postgres.sh up)"`` exports ``GRIPFORGE_TEST_POSTGRES_URL``; without it that test skips, except
+under CI, where it fails.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+
+from tests.loop.campaign_helpers import write_campaign
+from tests.loop.tiny import tiny_scene_toml, write_set_config
+
+ROOT = Path(__file__).resolve().parents[2]
+EXPERIMENTS = ROOT / "experiments"
+PNG = b"\x89PNG\r\n\x1a\n"
+SMOKE_WORKERS = max(1, min(os.cpu_count() or 1, 4))
+POSTGRES_URL = os.environ.get("GRIPFORGE_TEST_POSTGRES_URL")
+
+
+def run(script: str, *args: object, timeout: float = 300) -> subprocess.CompletedProcess:
+    """``python experiments/SCRIPT ARGS`` from the repository root (one BLAS thread, no display)."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "MPLBACKEND": "Agg", "OMP_NUM_THREADS": "1",
+           "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, str(EXPERIMENTS / script), *map(str, args)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=timeout, check=False)
+
+
+def ok(proc: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
+    """``proc`` after checking that it exited 0 (else its output is the failure message)."""
+    assert proc.returncode == 0, f"{proc.args[1]} exited {proc.returncode}:\n{proc.stdout[-2000:]}\n" \
+                                 f"{proc.stderr[-4000:]}"
+    return proc
+
+
+def printed_json(proc: subprocess.CompletedProcess) -> dict:
+    """The JSON object a script prints (the whole of its stdout)."""
+    try:
+        return json.loads(ok(proc).stdout)
+    except json.JSONDecodeError as exc:  # pragma: no cover - the failure message
+        raise AssertionError(f"stdout is not one JSON object ({exc}):\n{proc.stdout[-2000:]}") from None
+
+
+def finite(*values: object) -> bool:
+    return all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values)
+
+
+# --- the runs: each prepares its inputs in its own folder and runs one script -----------------------------
+def _tiny_scene(folder: Path) -> Path:
+    """The tests' miniature gripper (6 x 4 x 10 hexes of 2 mm, three materials, Darcy) as a TOML file."""
+    path = folder / "tiny.toml"
+    path.write_text(tiny_scene_toml())
+    return path
+
+
+def _tiny_loop(folder: Path, name: str, open_loop: bool) -> Path:
+    """A one-round campaign on the coarse grippers: one design tested in the virtual lab (sphere, centre)."""
+    lab = "objects = ['sphere']\nposes = 'centre'\n[acquisition]\nobjectives = ['sphere']"
+    path = write_campaign(folder, name=name, rounds=1, top="mode = 'open_loop'" if open_loop else "", lab=lab)
+    text = path.read_text().replace("designs_per_round = 2", "designs_per_round = 1")
+    text = text.replace("max_iter = 3\n", "max_iter = 1\n").replace("repeats = 2", "repeats = 1")
+    if open_loop:
+        text = text.replace("trials_per_round = 3\npromote = 2\n", "").replace("[sampler]\nn_startup_trials = 2\n", "")
+    else:
+        text = text.replace("trials_per_round = 3\npromote = 2\n", "trials_per_round = 1\npromote = 1\n")
+    path.write_text(text)
+    return path
+
+
+def campaign_benchmark(tmp: Path) -> tuple:
+    closed, opened = _tiny_loop(tmp, "closed", False), _tiny_loop(tmp, "open", True)
+    return run("campaigns/benchmark.py", "--seeds", "0", "--workers", "2", "--out", tmp / "runs",
+               "--report", tmp / "report", "--closed", closed, "--open", opened), tmp / "report"
+
+
+def surrogate_make_dataset(tmp: Path) -> tuple:
+    """From one finished baseline set of the miniature gripper (``--from-sets``), without the retraining step."""
+    from loop.baseline import load_config, run_set
+
+    run_set(load_config(write_set_config(tmp / "set", name="lin", designs=1, max_iter=1)), workers=1, log=None)
+    set_dir = tmp / "set" / "runs" / "tiny" / "lin"
+    return run("surrogate/make_dataset.py", "--out", tmp / "dataset", "--from-sets", set_dir,
+               "--designs-per-set", "1", "--no-retrain"), set_dir, tmp / "dataset"
+
+
+def fidelity_study(tmp: Path) -> tuple:
+    """Two levels (2D section, 4 mm hexes) of the miniature gripper, one design, one iteration, no lab."""
+    return run("fidelity/study.py", "--base", _tiny_scene(tmp), "--seeds", "1", "--levels", "2d,4mm",
+               "--max-iter", "1", "--no-lab", "--runs", tmp / "runs", "--out", tmp / "report"), tmp
+
+
+def surrogate_bench_response(tmp: Path) -> tuple:
+    return run("surrogate/bench_response.py", "--out", tmp / "out.json", "--predict-designs", "6"), tmp / "out.json"
+
+
+def bench_campaign_workers(tmp: Path) -> tuple:
+    return run("bench/campaign_workers.py", "--workers", "1", "--trials", "1", "--max-iter", "1", "--repeats", "1",
+               "--storage", POSTGRES_URL, "--out", tmp / "out.json"), tmp / "out.json"
+
+
+def bench_analysis(tmp: Path) -> tuple:
+    return (run("bench/analysis.py", "--scene", _tiny_scene(tmp), "--repeats", "1"),)
+
+
+def surrogate_bench_train(tmp: Path) -> tuple:
+    return run("surrogate/bench_train.py", "--out", tmp / "out.json", "--designs", "4", "--repeats", "1",
+               "--predict-designs", "3"), tmp / "out.json"
+
+
+def bench_mma_geometry(tmp: Path) -> tuple:
+    """No options at all: one MMA step at n = 25,000 and 100,000 and the geometry of a 25 x 25 x 50 grid."""
+    return (run("bench/mma_geometry.py"),)
+
+
+def bench_lab(tmp: Path) -> tuple:
+    return (run("bench/lab.py", "--scene", _tiny_scene(tmp), "--seed", "1"),)
+
+
+def bench_optimize(tmp: Path) -> tuple:
+    return (run("bench/optimize.py", "--scene", _tiny_scene(tmp), "--iterations", "2", "--naive-iterations", "1"),)
+
+
+def bench_cantilever(tmp: Path) -> tuple:
+    """No scene option: the real 60 x 20 x 4 top3d cantilever, one MMA iteration."""
+    return (run("bench/cantilever.py", "--max-iter", "1"),)
+
+
+def surrogate_ceilings(tmp: Path) -> tuple:
+    from surrogate.archive import read_designs
+    from surrogate.synthetic import write_synthetic_archive, write_synthetic_logs
+
+    ids = write_synthetic_archive(tmp / "designs", 8, seed=2)
+    records = read_designs(tmp / "designs", ids)
+    write_synthetic_logs(tmp / "logs", [records[i] for i in ids], seed=2, repeats=2)
+    return run("surrogate/ceilings.py", "--logs", tmp / "logs", "--designs", tmp / "designs",
+               "--out", tmp / "out.json"), tmp / "out.json"
+
+
+#: Every runnable script and its run, the longest first (they start in this order).
+SCRIPTS: dict[str, Callable[[Path], tuple]] = {
+    "campaigns/benchmark.py": campaign_benchmark,
+    "surrogate/make_dataset.py": surrogate_make_dataset,
+    "fidelity/study.py": fidelity_study,
+    "surrogate/bench_response.py": surrogate_bench_response,
+    "bench/campaign_workers.py": bench_campaign_workers,
+    "bench/analysis.py": bench_analysis,
+    "surrogate/bench_train.py": surrogate_bench_train,
+    "bench/mma_geometry.py": bench_mma_geometry,
+    "bench/lab.py": bench_lab,
+    "bench/optimize.py": bench_optimize,
+    "bench/cantilever.py": bench_cantilever,
+    "surrogate/ceilings.py": surrogate_ceilings,
+}
+
+
+def _test_name(script: str) -> str:
+    return "test_" + SCRIPTS[script].__name__
+
+
+@pytest.fixture(scope="module")
+def smoke(request, tmp_path_factory):
+    """``smoke(script)``: the outcome of the script's run; the runs of the selected tests start together."""
+    selected = {item.name for item in request.session.items if item.module is sys.modules[__name__]}
+    wanted = [s for s in SCRIPTS if _test_name(s) in selected
+              and (s != "bench/campaign_workers.py" or POSTGRES_URL)]
+    pool = ThreadPoolExecutor(SMOKE_WORKERS, thread_name_prefix="smoke")
+    futures: dict[str, Future] = {
+        s: pool.submit(SCRIPTS[s], tmp_path_factory.mktemp(SCRIPTS[s].__name__)) for s in wanted}
+    yield lambda script: futures[script].result()
+    pool.shutdown(wait=True, cancel_futures=True)
+
+
+def test_every_experiment_script_has_a_smoke_test():
+    found = {p.relative_to(EXPERIMENTS).as_posix() for p in EXPERIMENTS.rglob("*.py")
+             if 'if __name__ == "__main__"' in p.read_text()}
+    assert found == set(SCRIPTS), f"scripts without a smoke test: {sorted(found - set(SCRIPTS))}; " \
+                                  f"listed but gone: {sorted(set(SCRIPTS) - found)}"
+    assert all(callable(globals().get(_test_name(s))) for s in SCRIPTS)
+
+
+# --- experiments/bench ------------------------------------------------------------------------------------
+def test_bench_analysis(smoke):
+    (proc,) = smoke("bench/analysis.py")
+    out = printed_json(proc)
+    assert out["scene"] == "tiny.toml" and out["repeats"] == 1
+    assert {(r["mode"], r["design"]) for r in out["runs"]} == {(m, d) for m in ("fast", "naive")
+                                                              for d in ("uniform", "crisp")}
+    for design in ("uniform", "crisp"):
+        s = out["summary"][design]
+        assert finite(s["fast_median_s"], s["naive_median_s"], s["speedup"], s["fast_peak_rss_MB"])
+        assert s["same_result_rel"] < 1e-8  # the fast path and the naive one analyse the same design alike
+
+
+def test_bench_optimize(smoke):
+    (proc,) = smoke("bench/optimize.py")
+    out = printed_json(proc)
+    fast, naive = out["runs"]
+    assert (fast["mode"], fast["iterations"], naive["mode"], naive["iterations"]) == ("fast", 2, "naive", 1)
+    assert finite(fast["final_cost"], naive["final_cost"], *out["summary"].values())
+    assert fast["profile_top_self"] and 0 < fast["profile_total_s"]
+
+
+def test_bench_lab(smoke):
+    (proc,) = smoke("bench/lab.py")
+    out = printed_json(proc)
+    assert out["scene"] == "tiny.toml" and out["n_elements"] == 240
+    assert out["rows"] == 1240 and out["poses_solved"] > 0  # 3 objects x 41 poses x 10 repeats + durability
+    assert set(out["centre_force_N"]) == set(out["best_pose_force_N"]) == {"sphere", "cube", "coin"}
+    assert finite(out["seconds"], *out["centre_force_N"].values()) and 0.0 <= out["failed_fraction"] <= 1.0
+
+
+def test_bench_cantilever(smoke):
+    (proc,) = smoke("bench/cantilever.py")
+    out = printed_json(proc)
+    assert out["iterations"] == 1 and out["status"] == "max_iter"
+    assert finite(out["compliance"], out["relative_to_recorded"]) and out["compliance"] > 0
+    assert 0.0 <= out["grey_indicator_Mnd"] <= 1.0
+
+
+def test_bench_mma_geometry(smoke):
+    (proc,) = smoke("bench/mma_geometry.py")
+    out = printed_json(proc)
+    assert [m["n"] for m in out["mma"]] == [25_000, 100_000]
+    assert all(m["newton_steps"] > 0 and finite(m["best_s"]) for m in out["mma"])
+    assert len(out["geometry"]) == 2
+    assert all(g["exact"] and g["watertight"] and g["boxes"] > 0 for g in out["geometry"])
+
+
+def test_bench_campaign_workers(smoke):
+    if not POSTGRES_URL:
+        if os.environ.get("CI"):
+            pytest.fail("CI must smoke-test bench/campaign_workers.py: .ci/run exports GRIPFORGE_TEST_POSTGRES_URL")
+        pytest.skip("needs a PostgreSQL server: eval \"$(.ci/postgres.sh up)\" exports GRIPFORGE_TEST_POSTGRES_URL")
+    proc, out_path = smoke("bench/campaign_workers.py")
+    out = printed_json(proc)
+    assert json.loads(out_path.read_text()) == out
+    (r,) = out["runs"]
+    assert r["workers"] == 1 and r["trials"] == 1 and r["trials_per_worker"] == [1]
+    assert out["fidelity"]["max_iter"] == 1 and out["scaling"]["speedup_vs_1_worker"] == {"1": 1.0}
+    assert set(out["storage_overhead"]["round_trips_without_to_ms"]) >= {"tpe", "random", "repeats"}
+
+
+# --- experiments/campaigns --------------------------------------------------------------------------------
+def test_campaign_benchmark(smoke):
+    proc, report = smoke("campaigns/benchmark.py")
+    out = printed_json(proc)
+    assert set(out) == {"median_ratio", "target_met", "seeds"} and isinstance(out["target_met"], bool)
+    (seed,) = out["seeds"]
+    assert seed["seed"] == 0 and seed["tested_open"] == 1 and seed["tested_closed"] == 1
+    assert finite(seed["open_N"], seed["closed_N"])
+    summary = json.loads((report / "benchmark.json").read_text())
+    assert summary["seeds"] == out["seeds"] and {r["campaign"] for r in summary["runs"]} == {"closed-s0", "open-s0"}
+    assert all(r["rounds_done"] == 1 and len(r["best_so_far_by_round"]) == 1 for r in summary["runs"])
+    assert "Median ratio over seeds" in (report / "benchmark.md").read_text()
+    assert (report / "benchmark.png").read_bytes()[:8] == PNG
+
+
+# --- experiments/fidelity ---------------------------------------------------------------------------------
+def test_fidelity_study(smoke):
+    proc, tmp = smoke("fidelity/study.py")
+    assert "recommended screening level:" in ok(proc).stdout
+    report = json.loads((tmp / "report" / "report.json").read_text())
+    assert set(report) == {"meta", "levels", "results", "designs", "recommendation"}
+    assert report["meta"]["levels"] == ["2d", "4mm"] and report["meta"]["reference"] == "4mm"
+    assert report["meta"]["lab"] is None and report["meta"]["settings"]["max_iter"] == 1
+    assert all(report["results"][n]["finished"] == 1 for n in ("2d", "4mm"))
+    assert report["recommendation"]["level"] in ("2d", "4mm")
+    for level in ("2d", "4mm"):
+        assert json.loads((tmp / "runs" / level / "seed_00" / "result.json").read_text())["iterations"] == 1
+    assert (tmp / "report" / "report.md").read_text().strip()
+
+
+# --- experiments/surrogate --------------------------------------------------------------------------------
+def test_surrogate_bench_response(smoke):
+    proc, out_path = smoke("surrogate/bench_response.py")
+    out = printed_json(proc)
+    assert json.loads(out_path.read_text()) == out
+    timings = out["synthetic_in_process_s"]
+    assert out["predict_designs"] == 6 and timings["without_predictions"] == timings["with_predictions"] == 6 * 3
+    assert all(finite(v) for k, v in timings.items() if "_workers_" in k) and len(timings) == 6
+    assert out["real_designs"] is None
+
+
+def test_surrogate_bench_train(smoke):
+    proc, out_path = smoke("surrogate/bench_train.py")
+    out = printed_json(proc)
+    assert json.loads(out_path.read_text()) == out
+    assert out["designs"] == 4 and out["predict_designs"] == 3 and out["n_predictions"] == out["predict_rows"] == 9
+    assert out["members"] == len(out["epochs_per_member"]) and out["prediction_std_positive"] is True
+    assert finite(out["fit_s"], out["predict_in_memory_s"], out["predict_from_run_folders_s"])
+
+
+def test_surrogate_ceilings(smoke):
+    proc, out_path = smoke("surrogate/ceilings.py")
+    out = printed_json(proc)
+    assert json.loads(out_path.read_text()) == out
+    assert out["designs"] == 8 and out["grasps"] > 8
+    r2 = out["r2_ceiling"]
+    assert set(r2) == {"repeat_noise", "design_object", "design_times_profile", "design"}
+    # knowing more explains more: per cell >= per (design, object) >= per design
+    assert r2["repeat_noise"] >= r2["design_object"] - 1e-12 >= r2["design"] - 2e-12 and r2["repeat_noise"] <= 1
+
+
+def test_surrogate_make_dataset(smoke):
+    proc, set_dir, out = smoke("surrogate/make_dataset.py")
+    assert (set_dir / "design_00" / "result.json").is_file()
+    assert "dataset: 1 designs" in ok(proc).stdout
+    design = out / "designs" / "lin-d00"
+    assert design.is_symlink() and (design / "result.json").is_file()
+    assert (design / "response.json").is_file()  # step 4, gripforge lab respond
+    logs = sorted((out / "logs").rglob("*.parquet"))
+    assert [p.relative_to(out / "logs").as_posix() for p in logs] == ["sets/r02.parquet"]
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(logs[0])
+    assert table.num_rows == 3 * 5 * 3  # three objects, five poses, three repeats
+    assert set(table.column("design_id").to_pylist()) == {"lin-d00"}
