@@ -126,6 +126,12 @@ class NloptCCSA:
         Relative tolerance of NLopt's dual subproblem solve, in (0, 1).
     constraint_tol : float
         Tolerance of ``f_i(x) <= 0`` for feasibility, >= 0.
+    restarts : int
+        When NLopt reports convergence at a point better than the one it started from, start it again from its best
+        point, at most this many times (while the evaluation budget lasts); it stops for good when a run ends where
+        it began. LD_MMA started outside the feasible set can stop on ``xtol`` a few steps after reaching it, far
+        from the optimum (a convex quadratic with one linear constraint: f = 2.49 against 0.743), while started from
+        that point it converges; a restart costs the evaluations of one confirming run when the point is optimal.
     """
 
     def __init__(
@@ -143,6 +149,7 @@ class NloptCCSA:
         inner_maxeval: int = 0,
         dual_ftol_rel: float = 1e-14,
         constraint_tol: float = 1e-8,
+        restarts: int = 2,
     ) -> None:
         if algorithm not in ALGORITHMS:
             raise FemError(f"algorithm must be one of {list(ALGORITHMS)}, got {algorithm!r}")
@@ -161,6 +168,7 @@ class NloptCCSA:
         self.dual_ftol_rel = check_real("dual_ftol_rel", dual_ftol_rel, low=0.0, high=1.0,
                                         low_open=True, high_open=True)
         self.constraint_tol = check_real("constraint_tol", constraint_tol, low=0.0)
+        self.restarts = check_int("restarts", restarts, low=0)
 
     def _build(self, evals: _Evaluations, max_iter: int) -> nlopt.opt:
         opt = nlopt.opt(ALGORITHMS[self.algorithm], self.n)
@@ -201,11 +209,20 @@ class NloptCCSA:
         evals = _Evaluations(evaluate, self.m, self.constraint_tol, callback)
         if first is not None:
             evals.seed(x0, first)
-        opt = self._build(evals, max_iter)
-        xopt = None
+        xopt, start, restarts = None, x0, 0
         try:
-            xopt = opt.optimize(x0)
-            code = opt.last_optimize_result()
+            while True:
+                start_key = evals.best_key
+                opt = self._build(evals, max_iter - max(evals.count - 1, 0))
+                xopt = opt.optimize(start)
+                code = opt.last_optimize_result()
+                budget_left = evals.count - 1 < max_iter
+                if not (code in _CONVERGED and restarts < self.restarts and budget_left
+                        and evals.best_key != start_key):
+                    break
+                restarts += 1  # converged somewhere better than its start: confirm from there
+                start = evals.best_x.copy()
+                evals.last_key, evals.last = evals.best_key, evals.best  # the restart's first call is cached
             if code in _CONVERGED:
                 status, reason = "converged", _CONVERGED[code]
             elif code == nlopt.MAXEVAL_REACHED:

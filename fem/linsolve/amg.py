@@ -103,6 +103,9 @@ class AMGSolver(LinearSolver):
             self.ml = pyamg.smoothed_aggregation_solver(
                 A, B=self.B, strength=self.strength, max_coarse=self.max_coarse
             )
+            coarsest = self.ml.levels[-1].A
+            self.ml.coarse_solver(coarsest, np.zeros(coarsest.shape[0]))  # pyamg builds its pseudo-inverse lazily:
+            # build it here, so that the setup is billed to setup_seconds and not to the first solve
             self._baseline_iterations = None
             self._stale = False
             self.rebuilds += 1

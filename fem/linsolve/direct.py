@@ -43,6 +43,12 @@ from fem.linsolve import pardiso
 from fem.linsolve.base import LinearSolver, SolveInfo
 from fem.linsolve.refine import block_pcg
 
+#: A "solution" whose relative residual ``||A x - b|| / ||b||`` exceeds this is none, however small its backward
+#: error: x = 0 has residual 1. SuperLU returns such an x (|x| ~ 1e17, backward error ~1e-16) for a singular,
+#: inconsistent system; a sound factor of a nearly singular but valid system stays far below (a floating island
+#: at E_min = 1e-12 E: 5e-3).
+NO_SOLUTION_RESIDUAL = 0.5
+
 
 def _count(value: object, name: str, what: str) -> int:
     """``value`` as a non-negative integer option, or a :class:`FemError` naming it."""
@@ -180,10 +186,16 @@ class DirectSolver(LinearSolver):
         return (x[:, 0] if b.ndim == 1 else x), iterations
 
     def solve(self, b: np.ndarray, x0: np.ndarray | None = None) -> tuple[np.ndarray, SolveInfo]:
-        """:meth:`LinearSolver.solve`; a float32 refinement that missed ``refine_tol`` is reported as not converged
-        (the normwise backward error alone can pass a badly conditioned system's inaccurate solution)."""
+        """:meth:`LinearSolver.solve`; a float32 refinement that missed ``refine_tol``, or a relative residual above
+        :data:`NO_SOLUTION_RESIDUAL`, is reported as not converged (the normwise backward error alone can pass a
+        badly conditioned system's inaccurate solution, and a singular system's meaningless one)."""
         self._refine_failure = None
         x, info = super().solve(b, x0)
         if self._refine_failure is not None and info.converged:
             info.converged, info.reason = False, self._refine_failure
+        elif info.converged and info.relative_residual > NO_SOLUTION_RESIDUAL:
+            info.converged = False
+            info.reason = (f"relative residual {info.relative_residual:.3g}: the solution does no better than x = 0, "
+                           "the matrix is singular and the system has no solution (a free rigid-body mode under "
+                           "a net load?)")
         return x, info

@@ -40,13 +40,6 @@ def kkt_optimum(xmin: np.ndarray, xmax: np.ndarray) -> np.ndarray:
 
 STARTS = {"feasible": np.full(6, 0.2), "on-the-constraint": np.full(6, 0.4), "infeasible": np.full(6, 0.5)}
 
-NLOPT_MMA_INFEASIBLE = pytest.mark.xfail(
-    strict=True, reason="nlopt_mma from an infeasible start (x0 = 0.5, sum x0 = 3 > 2.4) steps to x = 0, evaluates "
-    "it twice and stops after 3 iterations with XTOL_REACHED at the best feasible point x = 0.366 (f0 = 2.49 "
-    "against the optimum 0.743); fem.nlopt_mma reports this as status 'converged'. NLopt's LD_MMA does the "
-    "same called directly (nlopt 2.x); nlopt_ccsaq and mma reach the optimum from the same start")
-
-
 class Recorder:
     """The quadratic as ``evaluate``, recording every point it is called at."""
 
@@ -74,9 +67,7 @@ def test_the_contract_covers_every_optimiser_the_loop_offers():
 
 
 @pytest.mark.parametrize("start", list(STARTS))
-def test_reaches_the_known_optimum_of_a_convex_quadratic_with_a_linear_constraint(method, start, request):
-    if method == "nlopt_mma" and start == "infeasible":
-        request.applymarker(NLOPT_MMA_INFEASIBLE)
+def test_reaches_the_known_optimum_of_a_convex_quadratic_with_a_linear_constraint(method, start):
     evaluate = Recorder()
     res = minimize(evaluate, STARTS[start], 0.0, 1.0, method=method, max_iter=300)
     assert isinstance(res, OptimizeResult) and res.method == method

@@ -294,20 +294,11 @@ def _outcome(solver: LinearSolver, A, b) -> tuple[str, str]:
     return "solved", f"residual {residual:.2g}"
 
 
-SUPERLU_SINGULAR = pytest.mark.xfail(
-    strict=True, reason="SuperLU on a singular, inconsistent system (a floating body under a net force) returns "
-    "|x| ~ 1e17 with ||Ax - b|| / ||b|| ~ 3 (reported in relative_residual) as converged=True: the normwise "
-    "backward error it checks is ~7e-17 because ||A|| ||x|| is huge; DirectSolver should also bound the relative "
-    "residual (or detect the tiny pivot) and report not converged")
-
-
 @pytest.mark.parametrize("case", list(BAD))
-def test_a_singular_or_indefinite_matrix_is_refused_reported_or_truly_solved(make, case, request, recwarn):
+def test_a_singular_or_indefinite_matrix_is_refused_reported_or_truly_solved(make, case, recwarn):
     # recwarn: pyamg's CG warns "Indefinite matrix detected" (with a filter of its own that 'ignore' cannot beat)
     A, b, modes = BAD[case]
     solver = make(modes)
-    if case == "singular-inconsistent" and _kind(solver) == "superlu":
-        request.applymarker(SUPERLU_SINGULAR)
     outcome, detail = _outcome(solver, A, b)
     expected = EXPECTED[_kind(solver)][case]
     assert expected is None or outcome == expected, (outcome, detail)
@@ -368,10 +359,6 @@ def test_amg_keeps_or_rebuilds_its_hierarchy_as_its_reuse_option_says(reuse, reb
     assert solver.rebuilds == rebuilds and len(set(hierarchies)) == rebuilds
 
 
-@pytest.mark.xfail(strict=True, reason="AMG's coarsest-level solver (pyamg's pinv, up to max_coarse = 1000 "
-                   "unknowns: an SVD) is built lazily by the first solve after prepare, so its cost is billed to "
-                   "SolveInfo.seconds instead of setup_seconds; prepare() should build it (e.g. call "
-                   "ml.coarse_solver once, or pass coarse_solver='splu' and factor it in _setup)")
 def test_amg_builds_its_whole_preconditioner_in_prepare(monkeypatch):
     import pyamg.multilevel
 
