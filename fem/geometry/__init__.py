@@ -11,7 +11,7 @@ Pipeline (paper section 5, METHOD.md section 7)::
               --write_step--> multi-body STEP (optional extra ``step``)
 
 Names are imported lazily, so ``import fem.geometry`` loads neither trimesh nor
-manifold3d nor OpenCASCADE until they are used.
+OpenCASCADE until they are used.
 """
 
 from __future__ import annotations

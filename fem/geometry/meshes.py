@@ -1,20 +1,19 @@
 """Watertight meshes of material occupancies, and STL / 3MF export.
 
 One material's solid is the union of the boxes of its cuboid cover
-(:mod:`fem.geometry.cuboids`), computed by manifold3d in voxel index units,
-where every box corner is an integer lattice point (exact in floating point).
-The union is checked to hold exactly the covered voxels (its volume) and to be
-watertight. Vertices are then mapped to mm::
+(:mod:`fem.geometry.cuboids`): the covered voxels, in voxel index units, where
+every corner is an integer lattice point (exact in floating point). Its
+surface is the voxels' boundary (:func:`fem.geometry.sheets.voxel_surface`,
+two triangles per voxel face), checked to enclose exactly the covered voxels
+and to be watertight. Vertices are then mapped to mm::
 
     X = origin + h * (i, j, k)
 
 so the volume of the mesh is ``n_voxels * hx * hy * hz`` up to rounding.
-manifold3d may triangulate a flat face with extra vertices inside it (off the
-lattice).
 
 A half model (grid starting at the symmetry plane x = 0) becomes the full
-gripper by one more union with its mirror image ``i -> -i`` (exact in index
-units); material touching the plane then fuses across it.
+gripper with its mirror image ``i -> -i`` (exact in index units); material
+touching the plane then fuses across it.
 
 Parts that touch only along an edge or at a corner are taken apart there
 (:func:`fem.geometry.sheets.separate_sheets`): every sheet of the surface gets
@@ -23,7 +22,7 @@ is given back exactly through the neighbouring triangles. No two vertices
 share a position, so the mesh stays watertight and 2-manifold (every edge in
 two triangles, every vertex one fan) in formats without topology (STL) and in
 readers that merge coincident vertices (trimesh, slicers); STL and 3MF carry
-the same mesh. Away from such contacts faces stay on the lattice planes.
+the same mesh. Away from such contacts every vertex is a lattice point.
 """
 
 from __future__ import annotations
@@ -34,13 +33,12 @@ import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-import manifold3d
 import numpy as np
 import trimesh
 
 from fem.errors import FemError
 from fem.geometry.cuboids import cover_counts, cuboid_cover, mirror_boxes_x
-from fem.geometry.sheets import separate_sheets
+from fem.geometry.sheets import separate_sheets, voxel_surface
 from fem.io import atomic_write_bytes
 
 __all__ = [
@@ -80,7 +78,7 @@ def boxes_to_mesh(
     origin: Sequence[float] = (0.0, 0.0, 0.0),
     mirror_x: bool = False,
 ) -> trimesh.Trimesh:
-    """Union of voxel-index boxes as one watertight mesh in mm.
+    """Union of voxel-index boxes as one watertight, 2-manifold mesh in mm.
 
     Parameters
     ----------
@@ -111,20 +109,14 @@ def boxes_to_mesh(
         )
     if len(boxes) == 0:
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
-    parts = [
-        manifold3d.Manifold.cube(tuple(map(float, b[3:] - b[:3]))).translate(tuple(map(float, b[:3])))
-        for b in boxes
-    ]
-    solid = manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add)
-    if mirror_x:  # one more union with the half's mirror image; exact in index units
-        solid = solid + solid.mirror((1.0, 0.0, 0.0))
+    if mirror_x:  # the half and its mirror image i -> -i, exact in index units
         boxes = mirror_boxes_x(boxes)
-    out = solid.to_mesh64()
-    v = np.asarray(out.vert_properties, dtype=float)[:, :3]
-    f = np.asarray(out.tri_verts, dtype=np.int64)
-    n_voxels = _union_voxels(boxes)
-    if not (np.isclose(solid.volume(), n_voxels, rtol=1e-9, atol=0.0)):
-        raise RuntimeError(f"cuboid union has volume {solid.volume()} voxels, expected {n_voxels}")
+    lo = boxes[:, :3].min(axis=0)
+    shifted = boxes - np.concatenate([lo, lo])
+    occupied = cover_counts(shifted, tuple(shifted[:, 3:].max(axis=0))) > 0
+    n_voxels = int(np.count_nonzero(occupied))
+    v, f = voxel_surface(occupied)
+    v += lo
     v, f = separate_sheets(v, f)
     index_mesh = trimesh.Trimesh(v, f, process=False)
     if not np.isclose(index_mesh.volume, n_voxels, rtol=1e-9, atol=0.0):
@@ -133,13 +125,6 @@ def boxes_to_mesh(
     if not (mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0):
         raise RuntimeError("cuboid union is not watertight; please report this occupancy")
     return mesh
-
-
-def _union_voxels(boxes: np.ndarray) -> int:
-    """Voxels in the union of boxes (indices may be negative after mirroring)."""
-    lo = boxes[:, :3].min(axis=0)
-    shifted = boxes - np.concatenate([lo, lo])
-    return int(np.count_nonzero(cover_counts(shifted, tuple(shifted[:, 3:].max(axis=0)))))
 
 
 def occupancy_mesh(

@@ -1,36 +1,37 @@
-"""One position per vertex: voxel surfaces made 2-manifold where parts touch along an edge or at a corner.
+"""Voxel surfaces that stay 2-manifold in files: parts touching along an edge or at a corner taken apart.
 
-Where two voxels of one material touch only along an edge (two empty voxels
-beside them) the surface has four triangles at that edge; where they touch
-only at a corner, two cones share a vertex. manifold3d keeps such places
-apart by index, duplicating the vertices, but formats without topology (STL)
-and readers that merge coincident vertices (trimesh, slicers) see the edge
-in four triangles again. :func:`separate_sheets` gives every sheet of the
-surface its own positions, by one rule for every contact (diagonal contacts
-are taken apart, as with 6-connected voxels):
+:func:`voxel_surface` gives the boundary of a voxel solid, two triangles per
+face between a solid and an empty voxel, outward-wound. Where two voxels touch
+only along an edge (two empty voxels beside them) four of its triangles meet
+at that edge; where they touch only at a corner, two cones share a vertex.
+Formats without topology (STL) and readers that merge coincident vertices
+(trimesh, slicers) see such an edge in four triangles or such a vertex
+pinched. :func:`separate_sheets` gives every sheet of the surface its own
+positions, by one rule for every contact (diagonal contacts are apart, as with
+6-connected voxels):
 
-1. vertices lying inside an axis-parallel edge of another sheet are put on it
-   (no T-junctions along a contact);
-2. vertices are merged by position; at an edge in four triangles each
+1. vertices are merged by position; at an edge in four triangles each
    triangle is paired with the one that bounds the same voxel, and every fan
    of triangles around a point becomes one vertex (a touching edge whose ends
    stay one vertex becomes two edges, each with its own midpoint);
-3. every vertex sharing its position with another moves ``gap`` voxels along
+2. every vertex sharing its position with another moves ``gap`` voxels along
    its outward normal (the volume gradient): into its own voxels where voxels
-   touch (a retreat), out of its own hole where two holes touch at a corner.
-   The triangles of the copies of one point are checked not to meet;
-4. the volume those moves took (or gave) is given back exactly through a new
+   touch (a retreat), out of its hole where two holes touch at a corner. The
+   triangles of the copies of one point are checked not to meet (separating
+   axes), other ways out are tried where they would;
+3. the volume those moves took (or gave) is given back exactly through a new
    vertex at the centroid of each triangle around a moved vertex, pushed along
    the triangle's normal by one common distance per body. The volume is affine
-   in each new vertex and no two of them share a triangle, so the body's
-   volume is that of its voxels up to rounding.
+   in each new vertex and no two of them share a triangle, so each body keeps
+   its voxels' volume up to rounding.
 
 The result is watertight with every edge in exactly two triangles, every
-vertex a single fan, consistent outward winding, the voxels' volume, and the
-Euler characteristic ``2 * chi`` of the voxel solid with diagonal contacts
-apart. Positions move by at most a few ``gap`` (1e-3 voxels by default: far
-below print resolution, far above float32 rounding of coordinates in mm).
-All positions are in voxel index units (lattice and half-lattice points in).
+vertex one fan, consistent outward winding, the voxels' volume, and the Euler
+characteristic ``2 * chi`` of the voxel solid with diagonal contacts apart.
+Vertices move by at most a few ``gap`` (1e-3 voxels by default: far below
+print resolution, far above float32 rounding of coordinates in mm), and only
+in the triangles at a contact; elsewhere every vertex is a lattice point.
+Positions are in voxel index units.
 """
 
 from __future__ import annotations
@@ -39,12 +40,12 @@ import itertools
 
 import numpy as np
 
-__all__ = ["SHEET_GAP", "separate_sheets", "triangles_intersect"]
+__all__ = ["SHEET_GAP", "separate_sheets", "triangles_intersect", "voxel_surface"]
 
 #: How far (voxel edge lengths) a vertex copy moves off a shared edge or corner.
 SHEET_GAP = 1e-3
-#: Positions are compared in eighths of a voxel (manifold3d's vertices of voxel boxes lie on the half lattice).
-_SCALE = 8.0
+#: Positions are compared to 2**-30 voxels (lattice points are exact).
+_SCALE = float(2**30)
 #: Triangle pairs per batch of the separating-axis test (memory ~ 400 bytes a pair).
 _BATCH = 50_000
 
@@ -57,10 +58,10 @@ def separate_sheets(
     Parameters
     ----------
     vertices : ndarray, shape (n, 3)
-        Positions in voxel index units (a union of voxel boxes: lattice and
-        half-lattice points).
+        Positions in voxel index units, as :func:`voxel_surface` gives them.
     faces : ndarray of int, shape (m, 3)
-        Outward-wound triangles of a closed surface.
+        Outward-wound triangles of a closed surface made of voxel faces, meeting
+        edge to edge (no vertex inside another triangle's edge).
     gap : float
         Move of each coincident vertex copy, in voxel edge lengths.
 
@@ -80,7 +81,6 @@ def separate_sheets(
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     if len(f) == 0:
         return v, f
-    v, f = _split_t_junctions(v, f)
     v, f, first, second = _split_fans(v, f)
     v, f = _split_parallel_edges(v, f, first, second)
     _, position, counts = np.unique(_key(v), axis=0, return_inverse=True, return_counts=True)
@@ -121,6 +121,46 @@ def separate_sheets(
     return out_v, out_f
 
 
+def voxel_surface(occupied: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The boundary of a voxel solid: two triangles per face between a solid and an empty voxel.
+
+    Parameters
+    ----------
+    occupied : ndarray of bool, shape (nx, ny, nz)
+        Solid voxels; voxel ``(i, j, k)`` is ``[i, i+1) x [j, j+1) x [k, k+1)``.
+
+    Returns
+    -------
+    vertices : ndarray, shape (n, 3)
+        Lattice points (voxel index units), each once.
+    faces : ndarray of int, shape (m, 3)
+        Outward-wound triangles. Where voxels touch only along an edge or at a
+        corner several triangles meet there; :func:`separate_sheets` takes
+        them apart.
+    """
+    occ = np.pad(np.asarray(occupied, dtype=bool), 1)
+    quads = []
+    for a in range(3):
+        b, c = (a + 1) % 3, (a + 2) % 3  # e_b x e_c = e_a
+        for step in (1, -1):
+            there = np.roll(occ, -step, axis=a)
+            cells = np.argwhere(occ & ~there)
+            if len(cells) == 0:
+                continue
+            base = cells.copy()
+            if step == 1:
+                base[:, a] += 1
+            ring = [np.zeros(3, dtype=np.int64) for _ in range(4)]
+            ring[1][b] = ring[2][b] = ring[2][c] = ring[3][c] = 1
+            corners = np.stack([base + r for r in (ring if step == 1 else ring[::-1])], axis=1)
+            quads.append(corners)
+    corners = np.concatenate(quads) - 1  # undo the padding
+    points, index = np.unique(corners.reshape(-1, 3), axis=0, return_inverse=True)
+    q = index.reshape(-1, 4)
+    faces = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+    return points.astype(float), faces
+
+
 def triangles_intersect(t1: np.ndarray, t2: np.ndarray, tol: float = 1e-12) -> np.ndarray:
     """Whether triangles ``t1[i]`` and ``t2[i]`` (shape (n, 3, 3)) meet, by separating axes.
 
@@ -156,34 +196,6 @@ def triangles_intersect(t1: np.ndarray, t2: np.ndarray, tol: float = 1e-12) -> n
 # --- topology ----------------------------------------------------------------------
 def _key(v: np.ndarray) -> np.ndarray:
     return np.round(v * _SCALE).astype(np.int64)
-
-
-def _split_t_junctions(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Put on every axis-parallel edge the vertices that lie inside it; fan such triangles from their centroid."""
-    key = _key(v)
-    start, end = f.ravel(), np.roll(f, -1, axis=1).ravel()
-    inserts: dict[int, np.ndarray] = {}
-    for axis in range(3):
-        other = [a for a in range(3) if a != axis]
-        _, line = np.unique(key[:, other], axis=0, return_inverse=True)
-        line = line.ravel()
-        span = int(key[:, axis].max() - key[:, axis].min()) + 2
-        code = line * span + (key[:, axis] - key[:, axis].min())
-        order = np.argsort(code, kind="stable")
-        ordered = code[order]
-        slots = np.flatnonzero((line[start] == line[end]) & (key[start, axis] != key[end, axis]))
-        lo = np.minimum(code[start[slots]], code[end[slots]])
-        hi = np.maximum(code[start[slots]], code[end[slots]])
-        first = np.searchsorted(ordered, lo, "right")
-        last = np.searchsorted(ordered, hi, "left")
-        for slot, i, j in zip(slots[last > first], first[last > first], last[last > first], strict=True):
-            inside = order[i:j]
-            _, one = np.unique(code[inside], return_index=True)  # one vertex per position
-            inside = inside[np.sort(one)]
-            inserts[int(slot)] = inside if code[end[slot]] > code[start[slot]] else inside[::-1]
-    if not inserts:
-        return v, f
-    return _fan_from_centroids(v, f, inserts)
 
 
 def _fan_from_centroids(v: np.ndarray, f: np.ndarray, inserts: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
