@@ -207,6 +207,8 @@ def export_run(
     if unknown or not formats:
         raise LoopError(f"--format {', '.join(unknown) or '(none)'}: choose from {', '.join(FORMATS)}")
     formats = list(dict.fromkeys(formats))
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise LoopError(f"--seed {seed}: the cover's seed must be a non-negative integer (default 0)")
     if "step" in formats:
         from fem.geometry import step_available
         from fem.geometry.step import INSTALL_HINT, StepUnavailableError
@@ -269,6 +271,8 @@ def export_run(
 
 def _make_folder(out: Path) -> list[Path]:
     """Create ``out`` and its missing parents; return the folders created, deepest first."""
+    if out.exists() and not out.is_dir():
+        raise LoopError(f"--out {out} is a file; choose a folder")
     missing = [p for p in [out, *out.parents] if not p.exists()]
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -276,8 +280,6 @@ def _make_folder(out: Path) -> list[Path]:
         _remove_empty(missing)
         raise LoopError(f"--out {out}: cannot create the folder ({describe_os_error(exc)}); "
                         "choose a writable --out") from None
-    if not out.is_dir():
-        raise LoopError(f"--out {out} is a file; choose a folder")
     return missing
 
 

@@ -25,7 +25,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "export", help="printable geometry of a run folder (STL per material, 3MF, STEP, VTI)",
         description="Threshold a run folder's design per material, cover it with cuboids and write meshes. "
-                    "The default is the optimised (half) domain; --full mirrors it at x = 0 into the gripper.")
+                    "The default is the optimised (half) domain; --full mirrors it at x = 0 into the gripper. "
+                    "STL and 3MF meshes are watertight and 2-manifold with the voxels' exact volume: voxels "
+                    "that touch only along an edge or at a corner are taken apart there by 1e-3 of a voxel.")
     p.add_argument("run_dir", help="run folder with config.json and design.npz")
     p.add_argument("--format", action="append", metavar="FMT",
                    help=f"one of {', '.join(FORMATS)}; repeat or separate by commas (default stl)")

@@ -121,3 +121,13 @@ def test_a_folder_that_cannot_be_created_is_one_line(tmp_path, monkeypatch, caps
     assert gripforge(monkeypatch, ["export", str(run), "--out", str(out)]) == 2
     one_line_error(capsys, "EACCES", str(out))
     assert not (tmp_path / "made").exists()
+
+
+@pytest.mark.parametrize("argv, words", [(["--seed", "-1"], ("--seed", "non-negative")),
+                                         (["--out", "FILE"], ("is a file",))])
+def test_a_bad_seed_or_an_out_that_is_a_file_is_one_line(tmp_path, monkeypatch, capsys, argv, words):
+    run = run_folder(tmp_path / "run", contact_map())
+    argv = [str(run / "config.json") if a == "FILE" else a for a in argv]
+    assert gripforge(monkeypatch, ["export", str(run), *argv]) == 2
+    one_line_error(capsys, *words)
+    assert not (run / "export").exists()
