@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import csv
 import tomllib
 from functools import cache
 from pathlib import Path
@@ -42,3 +43,16 @@ def good_row(**changes) -> dict:
            "failure_mode": "", "rig_id": "rig-1", "timestamp": "2024-05-01T12:00:00Z", "plan_id": "plan-a"}
     row.update(changes)
     return row
+
+
+def write_csv_log(path: Path, rows: list[dict], columns=None) -> Path:
+    """A CSV grasp log at ``path``: the header ``columns`` (default: the schema's) and one line per row dict."""
+    from loop.lab.schema import COLUMN_NAMES
+
+    columns = COLUMN_NAMES if columns is None else columns
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(columns))
+        w.writeheader()
+        for r in rows:
+            w.writerow({c: r.get(c, "") for c in columns})
+    return path

@@ -14,16 +14,7 @@ from loop.lab import store as store_module
 from loop.lab.schema import COLUMN_NAMES, rows_to_table, validate_rows, write_log
 from loop.lab.store import LogStore
 from surrogate import schema as surrogate_schema
-from tests.loop.lab_scenes import good_row
-
-
-def _csv(path: Path, rows: list[dict], columns=COLUMN_NAMES) -> Path:
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(columns))
-        w.writeheader()
-        for r in rows:
-            w.writerow({c: r.get(c, "") for c in columns})
-    return path
+from tests.loop.lab_scenes import good_row, write_csv_log
 
 
 def _snapshot(root: Path) -> dict[str, bytes]:
@@ -47,7 +38,7 @@ EXPECTED = {3: "force_N", 4: "vacuum_kPa", 5: "object", 6: "design_id", 7: "time
 
 
 def test_bad_rows_are_quarantined_with_their_reason_and_good_rows_kept(tmp_path):
-    log = _csv(tmp_path / "log.csv", MIXED)
+    log = write_csv_log(tmp_path / "log.csv", MIXED)
     report = LogStore(tmp_path / "store").import_files([log], known_designs={"pinch"})
     assert report.added == 2 and report.quarantined == 8 and not report.ok
     stored = LogStore(tmp_path / "store").read().to_pylist()
@@ -66,14 +57,14 @@ def test_bad_rows_are_quarantined_with_their_reason_and_good_rows_kept(tmp_path)
 
 def test_reimporting_adds_nothing(tmp_path):
     rows = [good_row(repeat=str(r)) for r in range(4)]
-    log = _csv(tmp_path / "log.csv", rows)
+    log = write_csv_log(tmp_path / "log.csv", rows)
     st = LogStore(tmp_path / "store")
     assert st.import_files([log]).added == 4
     before = _snapshot(tmp_path / "store")
     again = st.import_files([log])
     assert again.added == 0 and again.files[0].status == "already imported"
     assert _snapshot(tmp_path / "store") == before
-    copy = _csv(tmp_path / "copy.csv", rows[::-1])  # same rows, other bytes: every row is a duplicate
+    copy = write_csv_log(tmp_path / "copy.csv", rows[::-1])  # same rows, other bytes: every row is a duplicate
     third = st.import_files([copy])
     assert third.added == 0 and third.quarantined == 4
     assert st.read().num_rows == 4
@@ -85,14 +76,15 @@ def test_reimporting_adds_nothing(tmp_path):
 @pytest.mark.parametrize("where", ["_write_part", "table_bytes"])
 def test_a_crash_mid_import_leaves_the_store_as_it_was(tmp_path, monkeypatch, where):
     st = LogStore(tmp_path / "store")
-    st.import_files([_csv(tmp_path / "first.csv", [good_row(repeat="0")])])
+    st.import_files([write_csv_log(tmp_path / "first.csv", [good_row(repeat="0")])])
     before = _snapshot(tmp_path / "store")
 
     def crash(*args, **kwargs):
         raise RuntimeError("power cut")
 
     monkeypatch.setattr(store_module, where, crash)
-    second = _csv(tmp_path / "second.csv", [good_row(repeat=str(r)) for r in range(1, 6)] + [good_row(object="x")])
+    second = write_csv_log(tmp_path / "second.csv",
+                           [good_row(repeat=str(r)) for r in range(1, 6)] + [good_row(object="x")])
     with pytest.raises(RuntimeError, match="power cut"):
         st.import_files([second])
     assert _snapshot(tmp_path / "store") == before  # no part, no quarantine, no temp file, lock released
@@ -115,7 +107,7 @@ def test_a_crash_inside_the_atomic_write_leaves_no_part(tmp_path, monkeypatch):
 
     monkeypatch.setattr(fem.io.os, "replace", replace)
     with pytest.raises(LoopError, match="disk full"):  # a failed write is one line, not a traceback
-        st.import_files([_csv(tmp_path / "log.csv", [good_row()])])
+        st.import_files([write_csv_log(tmp_path / "log.csv", [good_row()])])
     assert st.parts() == [] and st.read().num_rows == 0
     assert not list((tmp_path / "store").rglob("*.tmp"))
 
@@ -137,15 +129,15 @@ def test_parquet_and_jsonl_logs_import_and_the_store_is_locked_while_importing(t
 
 def test_the_surrogate_reads_the_store(tmp_path):
     st = LogStore(tmp_path / "store")
-    st.import_files([_csv(tmp_path / "log.csv", [good_row(repeat=str(r)) for r in range(3)])])
+    st.import_files([write_csv_log(tmp_path / "log.csv", [good_row(repeat=str(r)) for r in range(3)])])
     rows = surrogate_schema.read_log_store([tmp_path / "store"])
     assert len(rows) == 3
 
 
 def test_cli_import_exit_code_and_summary(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(cli, "COMMAND_MODULES", ("loop.commands.lab",))
-    good = _csv(tmp_path / "good.csv", [good_row()])
-    bad = _csv(tmp_path / "bad.csv", [good_row(force_N="oops")])
+    good = write_csv_log(tmp_path / "good.csv", [good_row()])
+    bad = write_csv_log(tmp_path / "bad.csv", [good_row(force_N="oops")])
     store = str(tmp_path / "store")
     assert cli.main(["lab", "import", str(good), "--store", store]) == 0
     assert "added 1 row(s)" in capsys.readouterr().out

@@ -24,7 +24,7 @@ from loop.lab.schema import COLUMN_NAMES, rows_to_table, validate_rows, write_lo
 from loop.lab.store import LogStore
 from loop.lab.synthetic import write_design_folder
 from surrogate.errors import SurrogateError
-from tests.loop.lab_scenes import block, good_row
+from tests.loop.lab_scenes import block, good_row, write_csv_log
 
 TRAVERSAL = "d1/../../elsewhere"
 
@@ -41,15 +41,6 @@ def _one_line_error(capsys, rc: int, *needles: str) -> str:
     for n in needles:
         assert n in err, (n, err)
     return err
-
-
-def _csv(path: Path, rows: list[dict], columns=COLUMN_NAMES) -> Path:
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(columns))
-        w.writeheader()
-        for r in rows:
-            w.writerow({c: r.get(c, "") for c in columns})
-    return path
 
 
 def _design(folder: Path) -> Path:
@@ -104,7 +95,7 @@ def test_emulate_refuses_a_hand_written_plan_that_names_a_path(archive, tmp_path
 
 @pytest.mark.parametrize("bad", [TRAVERSAL, "c:elsewhere", "a\\b", "with space"])
 def test_import_quarantines_a_design_id_that_is_not_a_name_even_without_an_archive(tmp_path, bad):
-    report = LogStore(tmp_path / "store").import_files([_csv(tmp_path / "log.csv", [good_row(design_id=bad)])])
+    report = LogStore(tmp_path / "store").import_files([write_csv_log(tmp_path / "log.csv", [good_row(design_id=bad)])])
     assert report.added == 0 and report.quarantined == 1
     assert "design_id" in report.summary() and "never a path" in report.summary()
 
@@ -146,7 +137,7 @@ def test_a_lock_of_a_dead_import_is_taken_over_with_a_line_saying_so(tmp_path, f
     text = json.dumps({"pid": pid, "host": socket.gethostname(), "token": "x"}) if form == "json" else str(pid)
     (root / ".lock").write_text(text)
     said: list[str] = []
-    report = LogStore(root, log=said.append).import_files([_csv(tmp_path / "log.csv", [good_row()])])
+    report = LogStore(root, log=said.append).import_files([write_csv_log(tmp_path / "log.csv", [good_row()])])
     assert report.added == 1
     assert len(said) == 1 and "took over" in said[0] and str(pid) in said[0]
     assert not (root / ".lock").exists()
@@ -157,7 +148,8 @@ def test_a_lock_of_a_dead_import_is_taken_over_by_the_cli_with_a_line_on_stderr(
     root = tmp_path / "store"
     root.mkdir()
     (root / ".lock").write_text(json.dumps({"pid": _dead_pid(), "host": socket.gethostname()}))
-    assert cli.main(["lab", "import", str(_csv(tmp_path / "log.csv", [good_row()])), "--store", str(root)]) == 0
+    log = write_csv_log(tmp_path / "log.csv", [good_row()])
+    assert cli.main(["lab", "import", str(log), "--store", str(root)]) == 0
     assert "took over the lock" in capsys.readouterr().err
 
 
@@ -167,7 +159,7 @@ def test_a_live_owner_still_blocks_and_is_named(tmp_path):
     owner = {"pid": os.getpid(), "host": socket.gethostname(), "started": "2024-05-01T12:00:00Z", "token": "live"}
     (root / ".lock").write_text(json.dumps(owner))
     with pytest.raises(LoopError, match=f"pid {os.getpid()} on this host since 2024-05-01T12:00:00Z.*still running"):
-        LogStore(root).import_files([_csv(tmp_path / "log.csv", [good_row()])])
+        LogStore(root).import_files([write_csv_log(tmp_path / "log.csv", [good_row()])])
     assert json.loads((root / ".lock").read_text()) == owner  # untouched
     assert not (root / "parts").exists()
 
@@ -177,7 +169,7 @@ def test_a_lock_of_another_host_blocks(tmp_path):
     root.mkdir()
     (root / ".lock").write_text(json.dumps({"pid": _dead_pid(), "host": "rig-pc-7"}))
     with pytest.raises(LoopError, match="on host rig-pc-7"):
-        LogStore(root).import_files([_csv(tmp_path / "log.csv", [good_row()])])
+        LogStore(root).import_files([write_csv_log(tmp_path / "log.csv", [good_row()])])
 
 
 def test_the_lock_records_host_and_pid_while_importing(tmp_path, monkeypatch):
@@ -189,7 +181,7 @@ def test_the_lock_records_host_and_pid_while_importing(tmp_path, monkeypatch):
         return real(*args, **kwargs)
 
     monkeypatch.setattr(store_module, "validate_rows", spy)
-    LogStore(tmp_path / "store").import_files([_csv(tmp_path / "log.csv", [good_row()])])
+    LogStore(tmp_path / "store").import_files([write_csv_log(tmp_path / "log.csv", [good_row()])])
     assert seen["pid"] == os.getpid() and seen["host"] == socket.gethostname() and seen["token"]
 
 
@@ -213,7 +205,7 @@ def test_two_takeovers_of_one_stale_lock_do_not_both_win(tmp_path, monkeypatch):
 
     monkeypatch.setattr(store_module, "_serialised", competitor_first)
     with pytest.raises(LoopError, match="still running"):
-        LogStore(root).import_files([_csv(tmp_path / "log.csv", [good_row()])])
+        LogStore(root).import_files([write_csv_log(tmp_path / "log.csv", [good_row()])])
     assert json.loads((root / ".lock").read_text()) == winner
 
 
@@ -233,7 +225,7 @@ def test_an_empty_log_is_an_error_in_one_line(tmp_path, monkeypatch, capsys, nam
 def test_an_empty_log_among_good_ones_is_reported_and_fails_the_import(tmp_path, monkeypatch, capsys):
     _lab(monkeypatch)
     (tmp_path / "empty.csv").write_bytes(b"")
-    good = _csv(tmp_path / "good.csv", [good_row()])
+    good = write_csv_log(tmp_path / "good.csv", [good_row()])
     rc = cli.main(["lab", "import", str(good), str(tmp_path / "empty.csv"), "--store", str(tmp_path / "s")])
     out = capsys.readouterr().out
     assert rc == 1 and "added 1 row(s)" in out and "empty.csv: unreadable" in out and "no header" in out
@@ -242,13 +234,13 @@ def test_an_empty_log_among_good_ones_is_reported_and_fails_the_import(tmp_path,
 def test_a_header_only_log_is_zero_rows_and_says_so(tmp_path):
     """The header proves the file is a log of this schema: a rig that logged no grasp. It imports as 0 rows
     (status 0), with a note."""
-    report = LogStore(tmp_path / "store").import_files([_csv(tmp_path / "head.csv", [])])
+    report = LogStore(tmp_path / "store").import_files([write_csv_log(tmp_path / "head.csv", [])])
     assert report.ok and report.added == 0 and "a header and no grasp rows" in report.summary()
 
 
 def test_a_header_only_log_with_other_columns_is_an_error(tmp_path, monkeypatch, capsys):
     _lab(monkeypatch)
-    log = _csv(tmp_path / "head.csv", [], columns=("design", "force"))
+    log = write_csv_log(tmp_path / "head.csv", [], columns=("design", "force"))
     rc = cli.main(["lab", "import", str(log), "--store", str(tmp_path / "s")])
     _one_line_error(capsys, rc, "missing from the file")
 
@@ -294,11 +286,11 @@ def test_garbled_plans_are_one_line(tmp_path, monkeypatch, capsys, text, needle)
 def test_a_damaged_store_part_is_one_line(tmp_path, monkeypatch, capsys):
     _lab(monkeypatch)
     st = LogStore(tmp_path / "store")
-    st.import_files([_csv(tmp_path / "log.csv", [good_row()])])
+    st.import_files([write_csv_log(tmp_path / "log.csv", [good_row()])])
     st.parts()[0].write_bytes(b"PAR1 torn")
     rc = cli.main(["lab", "report", "--store", str(tmp_path / "store"), "--out", str(tmp_path / "r")])
     _one_line_error(capsys, rc, "store part", "damaged")
-    rc = cli.main(["lab", "import", str(_csv(tmp_path / "more.csv", [good_row(repeat="9")])),
+    rc = cli.main(["lab", "import", str(write_csv_log(tmp_path / "more.csv", [good_row(repeat="9")])),
                    "--store", str(tmp_path / "store")])
     _one_line_error(capsys, rc, "store part")
 
@@ -316,7 +308,7 @@ def test_import_into_a_full_or_read_only_folder_is_one_line_and_leaves_no_store(
     _lab(monkeypatch)
     monkeypatch.setattr(store_module, "_write_part", _fail(code))
     store = tmp_path / "new" / "store"
-    rc = cli.main(["lab", "import", str(_csv(tmp_path / "log.csv", [good_row(), good_row(force_N="x")])),
+    rc = cli.main(["lab", "import", str(write_csv_log(tmp_path / "log.csv", [good_row(), good_row(force_N="x")])),
                    "--store", str(store)])
     _one_line_error(capsys, rc, str(store), "nothing was imported")
     assert not (tmp_path / "new").exists()
@@ -324,18 +316,18 @@ def test_import_into_a_full_or_read_only_folder_is_one_line_and_leaves_no_store(
 
 def test_a_failed_commit_removes_its_quarantine_file(tmp_path, monkeypatch):
     st = LogStore(tmp_path / "store")
-    st.import_files([_csv(tmp_path / "first.csv", [good_row(repeat="0")])])
+    st.import_files([write_csv_log(tmp_path / "first.csv", [good_row(repeat="0")])])
     before = _snapshot(tmp_path / "store")
     monkeypatch.setattr(store_module, "_write_part", _fail(errno.ENOSPC))
     with pytest.raises(LoopError, match="no space left"):
-        st.import_files([_csv(tmp_path / "second.csv", [good_row(repeat="1"), good_row(object="x")])])
+        st.import_files([write_csv_log(tmp_path / "second.csv", [good_row(repeat="1"), good_row(object="x")])])
     assert _snapshot(tmp_path / "store") == before
 
 
 def test_import_into_a_store_below_a_file_is_one_line(tmp_path, monkeypatch, capsys):
     _lab(monkeypatch)
     (tmp_path / "afile").write_text("x")
-    rc = cli.main(["lab", "import", str(_csv(tmp_path / "log.csv", [good_row()])),
+    rc = cli.main(["lab", "import", str(write_csv_log(tmp_path / "log.csv", [good_row()])),
                    "--store", str(tmp_path / "afile" / "store")])
     _one_line_error(capsys, rc, "afile")
 
@@ -410,7 +402,7 @@ def test_lab_commands_write_under_runs_by_default_and_the_archive_ignores_those_
     plans = list(Path("runs", "plans").iterdir())
     assert [p.name for p in plans] == ["r01_sphere.csv"]  # a plan id with a round is still one file name
     assert read_plan(plans[0])[0]["plan_id"] == "r01/sphere"
-    log = _csv(tmp_path / "log.csv", [good_row(design_id="d1", repeat=str(r)) for r in range(2)])
+    log = write_csv_log(tmp_path / "log.csv", [good_row(design_id="d1", repeat=str(r)) for r in range(2)])
     assert cli.main(["lab", "import", str(log), "--designs", "runs"]) == 0
     assert LogStore(Path("runs", "grasp_logs")).read().num_rows == 2
     assert cli.main(["lab", "report", "--store", "runs/grasp_logs", "--designs", "runs"]) == 0
