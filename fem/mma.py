@@ -59,9 +59,9 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from fem._optim_checks import check_array, check_int, check_real, check_vector
 from fem.errors import FemError
 from fem.mma_subproblem import Subproblem, SubproblemSolution, solve_subproblem
+from fem.optim_interface import check_array, check_int, check_real, check_vector
 
 #: The keys of :meth:`MMA.state_dict`.
 STATE_KEYS = ("iteration", "xold1", "xold2", "low", "upp")

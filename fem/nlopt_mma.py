@@ -20,9 +20,16 @@ from __future__ import annotations
 import nlopt
 import numpy as np
 
-from fem._optim_checks import check_int, check_real, check_vector
 from fem.errors import FemError
-from fem.optimizers import Callback, Evaluate, OptimizeResult, checked_evaluation
+from fem.optim_interface import (
+    Callback,
+    Evaluate,
+    OptimizeResult,
+    check_int,
+    check_real,
+    check_vector,
+    checked_evaluation,
+)
 
 #: NLopt algorithm per name.
 ALGORITHMS = {"mma": nlopt.LD_MMA, "ccsaq": nlopt.LD_CCSAQ}

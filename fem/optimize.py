@@ -208,7 +208,7 @@ class Design:
     already_finished: bool = False
 
 
-def _fingerprint(scene: Scene, settings: Settings, x0: np.ndarray) -> str:
+def run_fingerprint(scene: Scene, settings: Settings, x0: np.ndarray) -> str:
     """What a checkpoint must match to be resumed: scene, settings and start, but not the iteration cap.
 
     ``max_iter`` only decides when the loop stops, so a run that reached its cap continues with a
@@ -361,7 +361,7 @@ def optimize(
     loop = _Loop(scene, x0, settings, model)
     if settings.optimizer != "mma":
         return _optimize_nlopt(loop, progress)
-    fingerprint = _fingerprint(scene, settings, x0)
+    fingerprint = run_fingerprint(scene, settings, x0)
     ckpt = None
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)

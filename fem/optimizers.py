@@ -35,19 +35,24 @@ Options (``options`` dict) by method:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from collections.abc import Mapping
 
 import numpy as np
 
-from fem._optim_checks import check_array, check_int, check_real, check_vector
 from fem.errors import FemError
 from fem.mma import MMA
+from fem.optim_interface import (
+    STATUSES,
+    Callback,
+    Evaluate,
+    OptimizeResult,
+    check_int,
+    check_real,
+    check_vector,
+    checked_evaluation,
+)
 
-#: ``evaluate(x) -> (f0, df0dx, fval, dfdx)``.
-Evaluate = Callable[[np.ndarray], tuple]
-#: ``callback(iteration, x, f0, fval) -> bool | None``; returning True stops the run.
-Callback = Callable[[int, np.ndarray, float, np.ndarray], "bool | None"]
+__all__ = ["METHODS", "STATUSES", "Callback", "Evaluate", "OptimizeResult", "checked_evaluation", "minimize"]
 
 METHODS = ("mma", "nlopt_mma", "nlopt_ccsaq")
 MMA_OPTIONS = (
@@ -56,72 +61,6 @@ MMA_OPTIONS = (
 NLOPT_OPTIONS = (
     "xtol", "xtol_rel", "ftol_rel", "ftol_abs", "inner_maxeval", "dual_ftol_rel", "constraint_tol",
 )
-#: Final states of a run.
-STATUSES = ("converged", "max_iter", "stopped", "failed")
-
-
-@dataclass(frozen=True)
-class OptimizeResult:
-    """The outcome of :func:`minimize`.
-
-    Attributes
-    ----------
-    x : ndarray, shape (n,)
-        The returned design: the last iterate (``"mma"``) or the best
-        point NLopt found.
-    f0 : float
-        Objective value at ``x``.
-    fval : ndarray, shape (m,)
-        Constraint values at ``x`` (feasible where ``<= 0``).
-    iterations : int
-        Optimiser iterations done (see the module docstring per method).
-    n_evaluations : int
-        Calls of ``evaluate``, the start included.
-    status : str
-        One of ``"converged"``, ``"max_iter"``, ``"stopped"`` (by the
-        callback) and ``"failed"``.
-    reason : str
-        Why the run ended, in words.
-    method : str
-        The method that ran.
-    """
-
-    x: np.ndarray
-    f0: float
-    fval: np.ndarray
-    iterations: int
-    n_evaluations: int
-    status: str
-    reason: str
-    method: str
-
-    @property
-    def max_constraint(self) -> float:
-        """The largest constraint value, ``-inf`` without constraints."""
-        return float(np.max(self.fval, initial=-np.inf))
-
-
-def checked_evaluation(evaluate: Evaluate, x: np.ndarray, m: int | None = None) -> tuple:
-    """Call ``evaluate(x)`` and check its four outputs' shapes and finiteness.
-
-    ``m`` is the number of constraints when known; with ``None`` it is taken
-    from ``fval``. Returns ``(f0, df0dx, fval, dfdx)`` as float and float64
-    arrays.
-    """
-    out = evaluate(x)
-    if not isinstance(out, tuple) or len(out) != 4:
-        raise FemError("evaluate(x) must return a tuple (f0, df0dx, fval, dfdx)")
-    n = x.shape[0]
-    f0 = check_real("evaluate f0", np.asarray(out[0]).item() if np.size(out[0]) == 1 else out[0])
-    df0dx = check_array("evaluate df0dx", out[1], (n,))
-    if m is None:
-        m = np.shape(out[2])[0] if np.ndim(out[2]) == 1 else None
-        if m is None:
-            raise FemError(f"evaluate fval must have shape (m,), got {np.shape(out[2])}")
-    fval = check_array("evaluate fval", out[2], (m,))
-    dfdx = out[3] if m or np.size(out[3]) else np.zeros((0, n))
-    dfdx = check_array("evaluate dfdx", dfdx, (m, n))
-    return f0, df0dx, fval, dfdx
 
 
 def minimize(

@@ -275,10 +275,10 @@ class RunFolder:
                            f"{self.option} for this run, or add --overwrite to replace that one")
         ckpt = self.path / "checkpoint.npz"
         if x_init is not None and settings.optimizer == "mma" and ckpt.is_file():
-            from fem.optimize import CORRUPT_CHECKPOINT_FIX, _fingerprint
+            from fem.optimize import CORRUPT_CHECKPOINT_FIX, run_fingerprint
 
             stored = str(read_npz(ckpt, "checkpoint", ["fingerprint"], fix=CORRUPT_CHECKPOINT_FIX)["fingerprint"])
-            if stored != _fingerprint(scene, settings, np.asarray(x_init, dtype=float)):
+            if stored != run_fingerprint(scene, settings, np.asarray(x_init, dtype=float)):
                 raise FemError(f"run folder {self.path} holds the checkpoint of another run (other scene, settings "
                                f"or initial design); give a new {self.option} for this run, or add --overwrite "
                                "to replace that one")

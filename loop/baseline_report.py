@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from fem.io import atomic_write_json, atomic_write_text
-from loop.baseline import SetConfig
+from loop.baseline_config import SetConfig, set_scene
 from loop.baseline_plots import SUCCESS, plot_overview, plot_pareto, plot_sheet
 from loop.diversity import set_diversity
 
@@ -164,9 +164,7 @@ def _markdown(cfg: SetConfig, rows: list[dict], names: list[str], summary: dict)
 
 def write_reports(cfg: SetConfig) -> tuple[list[dict], dict, dict[str, Path]]:
     """Write the set's table, summary and sheet, then the level's Pareto plot and set table."""
-    from loop.baseline import _scene
-
-    names = [m.material.name for m in _scene(cfg.scene_path).materials]
+    names = [m.material.name for m in set_scene(cfg.scene_path).materials]
     rows = collect_rows(cfg, names)
     for r in rows:
         ddir = cfg.design_dir(r["design"])

@@ -112,9 +112,9 @@ def server_version(url: str) -> str:
     import sqlalchemy
 
     from loop.campaign.secrets import resolve_credentials
-    from loop.campaign.storage import _with_driver
+    from loop.campaign.storage import with_driver
 
-    creds = resolve_credentials(_with_driver(url))
+    creds = resolve_credentials(with_driver(url))
     engine = sqlalchemy.create_engine(creds.url, **creds.engine_kwargs())
     with engine.connect() as conn:
         text = conn.execute(sqlalchemy.text("select version()")).scalar()

@@ -65,7 +65,8 @@ def spacing(h: float | Sequence[float]) -> np.ndarray:
     return arr
 
 
-def _origin(origin: Sequence[float]) -> np.ndarray:
+def check_origin(origin: Sequence[float]) -> np.ndarray:
+    """``origin`` (mm) as a float array of shape (3,), or a :class:`FemError` naming it."""
     arr = np.asarray(origin, dtype=float)
     if arr.shape != (3,) or not np.all(np.isfinite(arr)):
         raise FemError(f"origin must be three finite coordinates (mm), got {origin!r}")
@@ -99,7 +100,7 @@ def boxes_to_mesh(
         empty when there are no boxes.
     """
     boxes = np.asarray(boxes, dtype=np.int64).reshape(-1, 6)
-    hh, org = spacing(h), _origin(origin)
+    hh, org = spacing(h), check_origin(origin)
     if np.any(boxes[:, 3:] <= boxes[:, :3]):
         raise FemError("every box needs lo < hi on each axis")
     if mirror_x and org[0] != 0.0:
@@ -147,11 +148,12 @@ def material_meshes(
 ) -> dict[str, trimesh.Trimesh]:
     """One mesh per named material occupancy, in the mapping's order."""
     return {
-        _check_name(name): occupancy_mesh(occ, h, rng, origin, mirror_x) for name, occ in occupancies.items()
+        check_material_name(name): occupancy_mesh(occ, h, rng, origin, mirror_x) for name, occ in occupancies.items()
     }
 
 
-def _check_name(name: str) -> str:
+def check_material_name(name: str) -> str:
+    """``name`` when it can name a part file (letters, digits, ``_ - .``), else a :class:`FemError`."""
     if not isinstance(name, str) or not _NAME.match(name):
         raise FemError(f"material name {name!r} must be letters, digits, '_', '-' or '.', starting alnum")
     return name
@@ -218,7 +220,7 @@ def write_3mf(
     if not meshes:
         raise FemError("no meshes to write to 3MF; give at least one material")
     for name, mesh in meshes.items():
-        _check_name(name)
+        check_material_name(name)
         if len(mesh.faces) == 0:
             raise FemError(f"mesh of material {name!r} is empty; leave it out of the 3MF")
     payload = _model_xml(meshes, colors).encode("utf-8")
@@ -254,9 +256,9 @@ def export_meshes(
     Empty materials are skipped (no file).
     """
     folder = Path(folder)
-    _check_name(stem)
+    check_material_name(stem)
     full = {name: m for name, m in meshes.items() if len(m.faces)}
-    paths = {name: write_stl(m, folder / f"{stem}_{_check_name(name)}.stl") for name, m in full.items()}
+    paths = {name: write_stl(m, folder / f"{stem}_{check_material_name(name)}.stl") for name, m in full.items()}
     if full:
         paths["3mf"] = write_3mf(full, folder / f"{stem}.3mf")
     return paths

@@ -24,7 +24,7 @@ import numpy as np
 
 from fem.errors import FemError
 from fem.geometry.cuboids import mirror_boxes_x
-from fem.geometry.meshes import PALETTE, _check_name, _origin, spacing
+from fem.geometry.meshes import PALETTE, check_material_name, check_origin, spacing
 from fem.io import atomic_write_with
 
 __all__ = ["StepUnavailableError", "step_available", "write_step"]
@@ -160,7 +160,7 @@ def write_step(
     from OCP.TDocStd import TDocStd_Document
     from OCP.XCAFDoc import XCAFDoc_ColorType, XCAFDoc_DocumentTool
 
-    hh, org = spacing(h), _origin(origin)
+    hh, org = spacing(h), check_origin(origin)
     if mirror_x and org[0] != 0.0:
         raise FemError(
             f"mirroring at x = 0 needs the grid to start at the symmetry plane; "
@@ -171,7 +171,7 @@ def write_step(
     color_tool = XCAFDoc_DocumentTool.ColorTool_s(doc.Main())
     n_bodies = 0
     for m, (name, boxes) in enumerate(boxes_by_material.items()):
-        _check_name(name)
+        check_material_name(name)
         boxes = np.asarray(boxes, dtype=np.int64).reshape(-1, 6)
         if len(boxes) == 0:
             continue

@@ -116,13 +116,13 @@ def fetch_folder(store: Any, artifact: dict, dest: str | Path, marker: str = "re
     from optuna.artifacts import download_artifact
     from optuna.artifacts.exceptions import ArtifactNotFound
 
-    from loop.campaign.evaluate import _folder_lock
+    from loop.campaign.evaluate import folder_lock
 
     dest = Path(dest)
     if (dest / marker).is_file():
         return False
     dest.parent.mkdir(parents=True, exist_ok=True)
-    with _folder_lock(dest):
+    with folder_lock(dest):
         if (dest / marker).is_file():
             return False
         tmp = dest.parent / f".fetch-{dest.name}-{uuid.uuid4().hex[:8]}"

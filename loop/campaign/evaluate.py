@@ -83,7 +83,8 @@ def _scene(fidelity: Fidelity, limits: tuple[tuple[str, float], ...]) -> Any:
 
 
 @contextlib.contextmanager
-def _folder_lock(folder: Path) -> Iterator[None]:
+def folder_lock(folder: Path) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``folder/.lock`` (created with the folder) for the ``with`` block."""
     folder.mkdir(parents=True, exist_ok=True)
     fd = os.open(folder / ".lock", os.O_CREAT | os.O_RDWR, 0o644)
     try:
@@ -138,7 +139,7 @@ def run_design(fidelity: Fidelity, design: TrialDesign, run_dir: str | Path, ori
 
     run_dir = Path(run_dir)
     t0 = time.perf_counter()
-    with _folder_lock(run_dir):
+    with folder_lock(run_dir):
         result = read_result(run_dir)
         if result:
             return RunOutcome(run_dir.name, run_dir, str(result.get("status")), str(result.get("reason", "")),

@@ -167,7 +167,7 @@ class Campaign:
     def start(self) -> None:
         """Create the campaign folder and record the config, or check that it matches the recorded one."""
         from fem.io import atomic_write_json
-        from loop.baseline import _provenance
+        from loop.baseline import provenance
 
         with self.paths.locked():
             self.paths.create()
@@ -176,7 +176,7 @@ class Campaign:
                 check_config(self.paths.read_config()["config"], resolved)
             else:
                 now = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
-                atomic_write_json(self.paths.config_file, {"config": resolved, "created": now, **_provenance()})
+                atomic_write_json(self.paths.config_file, {"config": resolved, "created": now, **provenance()})
         self.publish()
 
     # --- the record workers read (loop.campaign.record) -------------------------------------

@@ -174,7 +174,8 @@ class Credentials:
         return redact(self.url, self.password)
 
 
-def _dialect(url: str) -> str:
+def url_dialect(url: str) -> str:
+    """The database kind of a storage URL: ``postgresql+psycopg2://...`` -> ``postgresql``."""
     return url.split(":", 1)[0].split("+", 1)[0].lower()
 
 
@@ -190,7 +191,7 @@ def resolve_credentials(url: str, secret_file: str | os.PathLike[str] | None = N
         For a URL that carries a password (:func:`check_url`, naming ``what``), or an unreadable secret file.
     """
     check_url(url, what)
-    if _dialect(url) not in _PASSWORD_ARG:
+    if url_dialect(url) not in _PASSWORD_ARG:
         return Credentials(url, None, "none")
     secret_file = secret_file or os.environ.get(ENV_PASSWORD_FILE) or None
     if secret_file:

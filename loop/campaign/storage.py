@@ -187,7 +187,7 @@ def _check_last_line(path: Path) -> None:
                         ) from None
 
 
-def _with_driver(url: str) -> str:
+def with_driver(url: str) -> str:
     """``postgresql://`` with the driver that is installed: SQLAlchemy 2.1 defaults to psycopg 3, the project
     depends on psycopg2 (``postgresql+psycopg2://``); a URL naming its driver is left as it is."""
     import importlib.util
@@ -203,9 +203,9 @@ def _with_driver(url: str) -> str:
 def _connect_timeout(url: str, policy: Any, kwargs: dict) -> dict:
     """``kwargs`` with ``connect_timeout`` for a PostgreSQL or MySQL driver (one attempt never outlasts the
     policy's time, nor :data:`CONNECT_TIMEOUT_S`); a URL that sets it keeps its own."""
-    from loop.campaign.secrets import _dialect
+    from loop.campaign.secrets import url_dialect
 
-    if _dialect(url) not in ("postgresql", "postgres", "mysql", "mariadb") or "connect_timeout=" in url:
+    if url_dialect(url) not in ("postgresql", "postgres", "mysql", "mariadb") or "connect_timeout=" in url:
         return kwargs
     seconds = int(max(2, min(CONNECT_TIMEOUT_S, math.ceil(policy.give_up_s))))  # libpq: at least 2 s
     return {**kwargs, "connect_args": {**kwargs.get("connect_args", {}), "connect_timeout": seconds}}
@@ -219,7 +219,7 @@ def _open_rdb(spec: str, secret_file: str | None, retry: Any, say: Callable[[str
     from loop.campaign.secrets import redact, resolve_credentials
 
     optuna = _optuna()
-    creds = resolve_credentials(_with_driver(spec), secret_file, what)
+    creds = resolve_credentials(with_driver(spec), secret_file, what)
     policy = retry or RetryPolicy()
     races = [0]
 
