@@ -3,10 +3,10 @@
 For design variables ``x`` (shape ``(m, nel)``, one row per material
 variable) the analysis computes, in order:
 
-1. filtered variables ``r = H x`` (:mod:`fem.filters`);
+1. filtered variables ``r = H x`` (:mod:`fem.physics.filters`);
 2. if the scene has a Darcy model: ``A(r_1) p = 0`` with prescribed
    pressures, the loads ``F = -T p`` and the energy loss ``EL = p^T A p``;
-3. the moduli ``E(r)`` (:mod:`fem.materials`) and ``K(E) u = F + f_ext``
+3. the moduli ``E(r)`` (:mod:`fem.physics.materials`) and ``K(E) u = F + f_ext``
    on the free dofs;
 4. functions of the state: ``SE = u^T K u`` (mJ), the output displacement
    ``D = l^T u`` (mm; ``l`` averages the output nodes' displacement along
@@ -35,13 +35,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fem.assembly import PatternAssembler, assemble_coo
-from fem.darcy import coupling_matrix, element_quadratic
-from fem.elements import ElementMatrices
 from fem.errors import FemError
-from fem.filters import DensityFilter
-from fem.linsolve import SolveInfo, make_solver, rigid_body_modes
+from fem.physics.assembly import PatternAssembler, assemble_coo
+from fem.physics.darcy import coupling_matrix, element_quadratic
+from fem.physics.elements import ElementMatrices
+from fem.physics.filters import DensityFilter
 from fem.scene import COMPONENTS, Scene
+from fem.solve import SolveInfo, make_solver, rigid_body_modes
 
 #: Names of the functions whose gradients :meth:`Model.evaluate` can return.
 FUNCTIONS = ("strain_energy", "output_displacement", "energy_loss", "volume")
@@ -64,7 +64,7 @@ class Evaluation:
     gradients : dict
         ``name -> array (m, nel)`` with respect to the design variables.
     solves : list of dict
-        Diagnostics of every linear solve (:class:`fem.linsolve.SolveInfo`).
+        Diagnostics of every linear solve (:class:`fem.solve.SolveInfo`).
     converged : bool
         False when a solve missed its tolerance or a value is not finite.
     reason : str
@@ -174,7 +174,7 @@ class Model:
             nodes = sup.where.nodes(g)
             for c in sup.components:
                 fixed[self.dim * nodes + comps.index(c)] = True
-        from fem.selectors import Face
+        from fem.mesh.selectors import Face
 
         for face in s.symmetry:
             nodes = Face(face).nodes(g)

@@ -17,14 +17,14 @@ from typing import Any
 
 import numpy as np
 
-from fem.darcy import DarcyParameters
-from fem.elements import FORMULATIONS
 from fem.errors import FemError
-from fem.grid import Grid
-from fem.io import read_toml
-from fem.linsolve import SolverOption, parse_option
-from fem.materials import LIBRARY, Material, SimpInterpolation
-from fem.selectors import Selector, parse_selector
+from fem.mesh.grid import Grid
+from fem.mesh.selectors import Selector, parse_selector
+from fem.output.io import read_toml
+from fem.physics.darcy import DarcyParameters
+from fem.physics.elements import FORMULATIONS
+from fem.physics.materials import LIBRARY, Material, SimpInterpolation
+from fem.solve import SolverOption, parse_option
 
 COMPONENTS = {2: ("x", "z"), 3: ("x", "y", "z")}
 

@@ -20,7 +20,7 @@ its designs are all the same, which the diversity measure shows).
 
 Layout under the output root ``out``::
 
-    out/<level>/<set>/design_<dd>/   run folder (fem.run_folder.write_run), genome.json,
+    out/<level>/<set>/design_<dd>/   run folder (fem.output.run_folder.write_run), genome.json,
                                      baseline.json (origin), pattern.png, overview.png
     out/<level>/<set>/               table.csv, table.md, summary.json, set.json, sheet.png
     out/<level>/                     pareto.png, sets.md (every set present)
@@ -133,7 +133,7 @@ def run_design(cfg: SetConfig, d: int) -> DesignOutcome:
     Never raises for a failing design: the error is written to ``error.json``
     in the folder and returned, so that the rest of the set goes on.
     """
-    from fem.io import atomic_write_json, atomic_write_text
+    from fem.output.io import atomic_write_json, atomic_write_text
 
     ddir = cfg.design_dir(d)
     if (ddir / "result.json").is_file():
@@ -141,8 +141,8 @@ def run_design(cfg: SetConfig, d: int) -> DesignOutcome:
     t0 = time.perf_counter()
     try:
         from fem.analysis import Model
-        from fem.optimize import optimize
-        from fem.run_folder import write_run
+        from fem.optim.optimize import optimize
+        from fem.output.run_folder import write_run
         from loop.baseline_plots import plot_overview, plot_pattern
 
         scene = set_scene(cfg.scene_path)
@@ -271,7 +271,7 @@ def run_set(cfg: SetConfig, designs: Sequence[int] | None = None, workers: int |
     log : callable, optional
         Receives one line per finished design; None is silent.
     """
-    from fem.io import atomic_write_json
+    from fem.output.io import atomic_write_json
 
     say = log or (lambda _line: None)
     designs = list(range(cfg.designs)) if designs is None else list(designs)

@@ -14,8 +14,8 @@ from pathlib import Path
 from typing import Any
 
 from fem.errors import FemError
-from fem.io import read_toml
-from fem.optimize import Settings
+from fem.optim.optimize import Settings
+from fem.output.io import read_toml
 from loop.errors import LoopError
 
 INITS = ("cppn", "uniform")

@@ -3,7 +3,7 @@
 The overview follows the paper's Table 1 (initial CPPN pattern, optimised
 topology, reconstructed design), drawn at the mid-y slice with x horizontal
 and z up, in mm. Colours follow the paper's Figure 2: grey A-30, light blue
-A-85, dark blue A-95 (:data:`fem.geometry.meshes.PALETTE`, in cascade order).
+A-85, dark blue A-95 (:data:`fem.cad.meshes.PALETTE`, in cascade order).
 The topology panel tints each element with the colour of the material its
 selector variables pick, faded to white by ``1 - r1``, so grey
 intermediate densities stay visible; the reconstruction is the thresholded
@@ -24,7 +24,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 
-from fem.io import atomic_write_bytes
+from fem.output.io import atomic_write_bytes
 from loop.errors import LoopError
 
 __all__ = ["material_colors", "plot_overview", "plot_pareto", "plot_pattern", "plot_sheet", "tinted_topology"]

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from fem.io import atomic_write_json, atomic_write_text
+from fem.output.io import atomic_write_json, atomic_write_text
 from loop.baseline_config import SetConfig, set_scene
 from loop.baseline_plots import SUCCESS, plot_overview, plot_pareto, plot_sheet
 from loop.diversity import set_diversity

@@ -26,7 +26,7 @@ USER_ERRORS: tuple[type[Exception], ...] = (FemError, LoopError, SurrogateError)
 
 def load_design_file(path: str | Path, n_materials: int, option: str = "--design") -> np.ndarray:
     """Read the design variables of a ``design.npz`` (key ``x``, shape ``(m, ...)``)."""
-    from fem.io import read_npz_array
+    from fem.output.io import read_npz_array
 
     x = read_npz_array(path, "x", option)
     if x.ndim == 0 or x.shape[0] != n_materials:
@@ -38,7 +38,7 @@ def load_design_file(path: str | Path, n_materials: int, option: str = "--design
 def cmd_analyze(args: argparse.Namespace) -> int:
     """One analysis at the scene's initial design (or the given one)."""
     from fem.analysis import Model
-    from fem.io import json_safe
+    from fem.output.io import json_safe
     from fem.scene import load_scene
 
     scene = load_scene(args.scene)
@@ -64,10 +64,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 def load_settings(path: str | None, overrides: dict, defaults: dict | None = None, scene=None):
     """Optimiser settings: ``defaults`` (a fidelity level's), a TOML file's ``[optimize]`` table, then overrides.
 
-    Without a cost anywhere, ``scene`` picks it (:func:`fem.optimize.default_cost`).
+    Without a cost anywhere, ``scene`` picks it (:func:`fem.optim.optimize.default_cost`).
     """
-    from fem.io import read_toml
-    from fem.optimize import Settings, default_cost
+    from fem.optim.optimize import Settings, default_cost
+    from fem.output.io import read_toml
 
     table: dict = dict(defaults or {})
     if path is not None:
@@ -104,15 +104,15 @@ def _print_run(status: str, reason: str, cost, initial, iterations: int, seconds
 def cmd_optimize(args: argparse.Namespace) -> int:
     """Optimise a scene's design and write the run folder."""
     from fem.analysis import Model
-    from fem.optimize import optimize
-    from fem.run_folder import RunFolder, write_run
+    from fem.optim.optimize import optimize
+    from fem.output.run_folder import RunFolder, write_run
     from fem.scene import load_scene
     from loop.defaults import under_runs
 
     scene = load_scene(args.scene)
     defaults = {}
-    if args.level is not None:  # the scene is the base of a fidelity level (fem.fidelity)
-        from fem.fidelity import level
+    if args.level is not None:  # the scene is the base of a fidelity level (fem.fidelity.levels)
+        from fem.fidelity.levels import level
 
         setup = level(args.level, scene)
         scene, defaults = setup.scene, {"max_iter": setup.level.max_iter}
@@ -124,7 +124,7 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     model = Model(scene)
     x0 = scene.uniform_design() if args.init is None else load_design_file(args.init, scene.n_materials, "--init")
     if args.level is not None and x0.shape[1:] != scene.grid.shape and x0.ndim in (3, 4):
-        from fem.fidelity import resample_design
+        from fem.fidelity.levels import resample_design
 
         print(f"--init {args.init}: resampled from grid {x0.shape[1:]} to the level's {scene.grid.shape}")
         x0 = resample_design(x0, x0.shape[1:], scene.grid)
@@ -212,7 +212,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"gripforge {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # last resort: a read-only or full folder, a vanished file
-        from fem.io import describe_os_error
+        from fem.output.io import describe_os_error
 
         print(f"gripforge {args.command}: error: {describe_os_error(exc)}{_os_hint(exc)}", file=sys.stderr)
         return 2

@@ -570,7 +570,7 @@ def initial_design(
     genome : Genome
     grid_shape : tuple of int
         ``(nx, nz)`` or ``(nx, ny, nz)``; an object with a ``shape``
-        attribute (a :class:`fem.grid.Grid`) is accepted too.
+        attribute (a :class:`fem.mesh.grid.Grid`) is accepted too.
     limits : sequence of float
         Volume limits ``r_m,max`` in ``(0, 1]``, one per material variable.
     """

@@ -1,10 +1,10 @@
 """Printable geometry from a run folder: threshold, cuboid cover, STL / 3MF / STEP / VTI.
 
 ``export_run(run_dir, formats)`` reads a run folder written by
-:func:`fem.run_folder.write_run` (``config.json`` for the scene,
+:func:`fem.output.run_folder.write_run` (``config.json`` for the scene,
 ``design.npz`` for the filtered fields ``r``), thresholds the fields into one
-occupancy grid per material (:func:`fem.geometry.material_occupancy`, the
-cascade of METHOD.md section 1), covers each with cuboids (section 7) and
+occupancy grid per material (:func:`fem.cad.material_occupancy`, the
+cascade of docs/method.md, section 2), covers each with cuboids (section 7) and
 writes, into ``out_dir`` (default ``RUN_DIR/export``):
 
 ========  ==========================================================
@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from fem.errors import FemError
-from fem.io import describe_os_error, read_npz_array, read_text
+from fem.output.io import describe_os_error, read_npz_array, read_text
 from loop.errors import LoopError
 
 if TYPE_CHECKING:  # the scene (scipy) loads with the first run folder, not with the command line
@@ -133,7 +133,7 @@ class ExportReport:
 
 def _voxels(design: RunDesign, threshold: float) -> tuple[list[np.ndarray], tuple[float, ...], tuple[float, ...]]:
     """Occupancy per material as 3D arrays, element sizes and origin (mm)."""
-    from fem.geometry import material_occupancy
+    from fem.cad import material_occupancy
 
     g, scene = design.scene.grid, design.scene
     occ = material_occupancy(list(design.r), threshold)
@@ -152,8 +152,8 @@ def _check_full(scene: Scene) -> None:
 
 
 def _write_vti(path: Path, design: RunDesign, threshold: float, full: bool) -> Path:
-    from fem.plots import material_map
-    from fem.vtk import write_vti
+    from fem.output.plots import material_map
+    from fem.output.vtk import write_vti
 
     g = design.scene.grid
     cells = {f"r_{n}": ri for n, ri in zip(design.names, design.r, strict=True)}
@@ -210,16 +210,16 @@ def export_run(
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise LoopError(f"--seed {seed}: the cover's seed must be a non-negative integer (default 0)")
     if "step" in formats:
-        from fem.geometry import step_available
-        from fem.geometry.step import INSTALL_HINT, StepUnavailableError
+        from fem.cad import step_available
+        from fem.cad.step import INSTALL_HINT, StepUnavailableError
 
         if not step_available():
             raise StepUnavailableError(f"STEP export needs OpenCASCADE (module OCP); {INSTALL_HINT}")
     design = load_run(run_dir)
     if full:
         _check_full(design.scene)
-    from fem.geometry import cover_report, cuboid_cover
-    from fem.geometry.meshes import boxes_to_mesh, write_3mf, write_stl
+    from fem.cad import cover_report, cuboid_cover
+    from fem.cad.meshes import boxes_to_mesh, write_3mf, write_stl
 
     occ, h, origin = _voxels(design, threshold)
     if not any(o.any() for o in occ):
@@ -250,7 +250,7 @@ def export_run(
         if "3mf" in formats:
             files["3mf"] = [write_3mf(meshes, out / f"{stem}.3mf")]
         if "step" in formats:
-            from fem.geometry import write_step
+            from fem.cad import write_step
 
             files["step"] = [write_step(boxes, out / f"{stem}.step", h, origin, mirror_x=full)]
         if "vti" in formats:
@@ -293,7 +293,7 @@ def _remove_empty(folders: list[Path]) -> None:
 
 
 def _write_report(path: Path, report: ExportReport, threshold: float, seed: int) -> None:
-    from fem.io import atomic_write_json
+    from fem.output.io import atomic_write_json
 
     atomic_write_json(path, {
         "run_dir": str(report.run_dir), "full": report.full, "threshold": threshold, "cover_seed": seed,

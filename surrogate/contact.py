@@ -3,7 +3,7 @@
 For a grasp of object :math:`O` at pose :math:`(d_x, d_y, t_x, t_y)` and a
 design's actuated surface (:class:`surrogate.response.ActuatedSurface`: nodes
 :math:`x_i`, collapsed-state displacements :math:`u_i`, areas :math:`A_i`), the
-object is placed as the lab places it (:func:`fem.geometry.grasp_objects.approach_height`:
+object is placed as the lab places it (:func:`fem.grasp.objects.approach_height`:
 raised into the undeformed gripper at the centre pose until within
 :data:`CLEARANCE_MM` of the solid, at any other pose approached along the
 gripper's axis to that height plus the offset and rotation, stopping early on
@@ -55,7 +55,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from fem.errors import FemError
-from fem.geometry.grasp_objects import approach_height, make_object, pose_transform
+from fem.grasp.objects import approach_height, make_object, pose_transform
 from surrogate.errors import SurrogateError
 from surrogate.response import ActuatedSurface
 

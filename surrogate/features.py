@@ -30,7 +30,7 @@ Channels (``channels``):
   under the cascade of variables :math:`r_1 .. r_m` (topology, then material
   selectors), :math:`\\phi_k = r_1 \\cdots r_k (1 - r_{k+1})` with
   :math:`r_{m+1} = 0`; the shares sum to the solid fraction :math:`r_1` and
-  threshold to :func:`fem.geometry.voxels.material_occupancy` at 0.5;
+  threshold to :func:`fem.cad.voxels.material_occupancy` at 0.5;
 * ``"variables"``: the filtered variables :math:`r_k` themselves.
 """
 

@@ -28,7 +28,7 @@ Rules:
   the model is rebuilt from its kind's class (:data:`surrogate.base.MODEL_KINDS`),
   never from an importable name in the file;
 * ``current.json`` and ``logs.json`` are replaced atomically
-  (:func:`fem.io.atomic_write_json`).
+  (:func:`fem.output.io.atomic_write_json`).
 
 Why arrays rather than pickles for the scikit-learn baselines: a pickle runs
 code when it is loaded and ties a file to one scikit-learn version; the
@@ -60,7 +60,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from fem.io import atomic_save_npz, atomic_write_bytes, atomic_write_json
+from fem.output.io import atomic_save_npz, atomic_write_bytes, atomic_write_json
 from surrogate.errors import SurrogateError
 from surrogate.features import FeatureSpec
 from surrogate.metrics import finite_or_none

@@ -20,7 +20,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from scipy.stats import norm
 
-from fem.io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from fem.output.io import atomic_write_bytes, atomic_write_json, atomic_write_text
 from surrogate.metrics import LEVELS, finite_or_none
 
 __all__ = ["parity_plot", "write_report"]

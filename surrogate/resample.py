@@ -18,8 +18,8 @@ so the mean of the field, a material's volume fraction, is preserved exactly
 2D designs (``(nx, nz)``) are extrusions along y: their resampled
 ``(nx', nz')`` section is repeated along the canonical y axis.
 
-The averaging itself lives in :mod:`fem.resample` (the fidelity levels of
-:mod:`fem.fidelity` move designs with it too); this module fixes the canonical
+The averaging itself lives in :mod:`fem.fidelity.resample` (the fidelity levels of
+:mod:`fem.fidelity.levels` move designs with it too); this module fixes the canonical
 grid and turns the fem layer's errors into :class:`SurrogateError`.
 """
 
@@ -29,8 +29,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from fem import resample as _fem
 from fem.errors import FemError
+from fem.fidelity import resample as fem_resample
 from surrogate.errors import SurrogateError
 
 __all__ = ["CANONICAL_SHAPE", "overlap_weights", "resample_cells", "to_canonical"]
@@ -42,10 +42,10 @@ CANONICAL_SHAPE: tuple[int, int, int] = (16, 16, 32)
 def overlap_weights(n_in: int, n_out: int) -> np.ndarray:
     """Overlap matrix :math:`W` (``(n_out, n_in)``) of two uniform partitions of [0, 1].
 
-    See :func:`fem.resample.overlap_weights`.
+    See :func:`fem.fidelity.resample.overlap_weights`.
     """
     try:
-        return _fem.overlap_weights(n_in, n_out)
+        return fem_resample.overlap_weights(n_in, n_out)
     except FemError as exc:
         raise SurrogateError(str(exc)) from None
 
@@ -53,7 +53,7 @@ def overlap_weights(n_in: int, n_out: int) -> np.ndarray:
 def resample_cells(field: np.ndarray, shape: Sequence[int]) -> np.ndarray:
     """Volume-average ``field`` (leading channel axes kept) onto a grid of ``shape``.
 
-    See :func:`fem.resample.resample_cells`.
+    See :func:`fem.fidelity.resample.resample_cells`.
 
     Parameters
     ----------
@@ -68,7 +68,7 @@ def resample_cells(field: np.ndarray, shape: Sequence[int]) -> np.ndarray:
         Shape ``(..., *shape)``.
     """
     try:
-        return _fem.resample_cells(field, shape)
+        return fem_resample.resample_cells(field, shape)
     except FemError as exc:
         raise SurrogateError(str(exc)) from None
 

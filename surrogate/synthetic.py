@@ -27,8 +27,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from fem.geometry.voxels import material_occupancy
-from fem.io import atomic_save_npz, atomic_write_bytes, atomic_write_json
+from fem.cad.voxels import material_occupancy
+from fem.output.io import atomic_save_npz, atomic_write_bytes, atomic_write_json
 from surrogate.archive import DesignRecord, design_record
 from surrogate.dataset import GraspDataset, assemble
 from surrogate.errors import SurrogateError

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fem.optimize import Settings, optimize
+from fem.optim.optimize import Settings, optimize
 from fem.scene import load_scene
 
 ROOT = Path(__file__).resolve().parents[2]

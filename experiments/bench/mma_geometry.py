@@ -14,9 +14,9 @@ import time
 
 import numpy as np
 
-from fem.geometry.cuboids import cover_report, cuboid_cover
-from fem.geometry.meshes import occupancy_mesh
-from fem.mma import MMA
+from fem.cad.cuboids import cover_report, cuboid_cover
+from fem.cad.meshes import occupancy_mesh
+from fem.optim.mma import MMA
 
 
 def mma_step(n: int, repeats: int = 3) -> dict:

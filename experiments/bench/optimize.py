@@ -1,6 +1,6 @@
 """Benchmark: seconds per optimisation iteration on the paper's gripper, fast path against the naive way.
 
-Runs ``fem.optimize`` on the paper scene (31,250 hexes, three materials,
+Runs ``fem.optim.optimize`` on the paper scene (31,250 hexes, three materials,
 Darcy on, phi_lin, n = 1) from a CPPN-patterned start for ``--iterations``
 iterations with the fast path (pattern assembly, PARDISO with reuse and the
 auto precision policy), then the same start for ``--naive-iterations`` with
@@ -42,7 +42,7 @@ def _start_design(scene) -> np.ndarray:
 
 def _run(mode: str, scene_path: str, iterations: int, profile: bool, queue) -> None:
     from fem.analysis import Model
-    from fem.optimize import Settings, optimize
+    from fem.optim.optimize import Settings, optimize
     from fem.scene import load_scene
 
     scene = load_scene(scene_path)

@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
                "commit": commit, "wall_seconds": time.perf_counter() - t0, "target_ratio": TARGET_RATIO,
                "median_ratio": median, "target_met": median is not None and median >= TARGET_RATIO,
                "seeds": rows, "runs": runs}
-    from fem.io import atomic_write_json, atomic_write_text
+    from fem.output.io import atomic_write_json, atomic_write_text
 
     report = Path(args.report)
     report.mkdir(parents=True, exist_ok=True)

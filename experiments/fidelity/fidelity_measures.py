@@ -7,7 +7,7 @@ For design ``d`` on level ``L`` against the reference (finest) level ``R``:
   force, so repeat noise does not count as a level's error; a relative error is
   undefined where the reference holds nothing);
 * the IoU of the thresholded designs on the reference grid: the filtered fields ``r``
-  of ``L`` are resampled to ``R``'s grid (:func:`fem.fidelity.resample_design`: cell
+  of ``L`` are resampled to ``R``'s grid (:func:`fem.fidelity.levels.resample_design`: cell
   averages; 2D sections extruded along y), both are thresholded at 0.5 through the
   material cascade, and
 
@@ -60,7 +60,7 @@ def load_run(folder: Path) -> dict[str, Any] | None:
 
 def iou(r_level: np.ndarray, r_ref: np.ndarray) -> tuple[float, float]:
     """Solid IoU and mean per-material IoU of two cascaded field stacks of one grid (threshold 0.5)."""
-    from fem.geometry.voxels import material_occupancy
+    from fem.cad.voxels import material_occupancy
 
     a, b = material_occupancy(list(r_level), 0.5), material_occupancy(list(r_ref), 0.5)
     sa, sb = np.logical_or.reduce(a), np.logical_or.reduce(b)
@@ -110,7 +110,7 @@ def compare(runs: dict[str, dict[int, dict | None]], reference: str, grids: dict
 
     ``runs[level][d]`` is :func:`load_run`'s dict; ``grids[level]`` the level's element shape.
     """
-    from fem.fidelity import resample_design
+    from fem.fidelity.levels import resample_design
 
     ref_runs = runs[reference]
     rows, levels = [], {}

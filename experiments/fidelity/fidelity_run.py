@@ -4,13 +4,13 @@ Runs in its own process (``study.py one ...``), so that its peak memory is its o
 ``resource.getrusage(RUSAGE_SELF).ru_maxrss`` after the optimisation (before the lab)
 is the level's peak; the RSS after the imports is recorded beside it.
 
-Run folder ``<runs>/<level>/seed_<dd>/``: :func:`fem.run_folder.write_run`'s files,
+Run folder ``<runs>/<level>/seed_<dd>/``: :func:`fem.output.run_folder.write_run`'s files,
 ``genome.json``, ``fidelity.json`` (time, memory, settings) and ``lab.json`` (the
 retention force). A folder with ``result.json`` and ``fidelity.json`` is finished and
 its optimisation skipped; without them the optimiser resumes its ``checkpoint.npz``.
 2D designs are extruded to the 3D level of their element size for the lab, in
 ``seed_<dd>/lab3d/`` (a run folder the design archive reads). The 2D section assumes
-end caps that seal (:mod:`fem.section`); a plain extrusion has none, so its chamber,
+end caps that seal (:mod:`fem.fidelity.section`); a plain extrusion has none, so its chamber,
 which reaches the faces y = 0 and y = L_y, would leak into the atmosphere there. With
 ``end_caps`` (the default) the extrusion gets the caps the section assumes: in the
 layers of elements at y = 0 and y = L_y, the chamber (the void of the thresholded
@@ -64,10 +64,10 @@ def optimise(level_name: str, d: int, base: str, runs: Path, settings_table: dic
     """Optimise design ``d`` on ``level_name`` into its run folder (or resume it); returns ``fidelity.json``."""
     rss_start = rss_mb()
     from fem.analysis import Model
-    from fem.fidelity import level
-    from fem.io import atomic_write_json, atomic_write_text
-    from fem.optimize import optimize
-    from fem.run_folder import write_run
+    from fem.fidelity.levels import level
+    from fem.optim.optimize import optimize
+    from fem.output.io import atomic_write_json, atomic_write_text
+    from fem.output.run_folder import write_run
     from loop.cppn import genome_for_design, initial_design
 
     folder = run_dir(runs, level_name, d)
@@ -108,9 +108,9 @@ def chamber(section_map: np.ndarray) -> np.ndarray:
 
 def _lab_folder(folder: Path, level_name: str, base: str, end_caps: bool = True) -> tuple[Path, str]:
     """The design archive and id the lab reads: the run folder itself (3D), or its 3D extrusion (2D)."""
-    from fem.fidelity import extrusion_level, get_level, level_scene_dict, resample_design
-    from fem.geometry.voxels import material_occupancy
-    from fem.io import atomic_save_npz, atomic_write_json
+    from fem.cad.voxels import material_occupancy
+    from fem.fidelity.levels import extrusion_level, get_level, level_scene_dict, resample_design
+    from fem.output.io import atomic_save_npz, atomic_write_json
     from fem.scene import scene_from_dict
 
     if get_level(level_name).dimension == 3:
@@ -141,7 +141,7 @@ def _lab_folder(folder: Path, level_name: str, base: str, end_caps: bool = True)
 def lab(level_name: str, d: int, base: str, runs: Path, repeats: int, seed: int, end_caps: bool = True
         ) -> dict[str, Any]:
     """The virtual lab's retention force of the sphere at the centre pose (``repeats`` grasps); writes ``lab.json``."""
-    from fem.io import atomic_write_json
+    from fem.output.io import atomic_write_json
     from loop.lab.archive import DesignArchive
     from loop.lab.plan import build_plan
     from loop.lab.virtual import emulate
@@ -174,7 +174,7 @@ def lab(level_name: str, d: int, base: str, runs: Path, repeats: int, seed: int,
 def main_one(level_name: str, d: int, base: str, runs: Path, settings_table: dict, set_seed: int, stride: int,
              lab_repeats: int, lab_seed: int, with_lab: bool, end_caps: bool = True) -> int:
     """The child process's work: optimise (unless finished), then the lab (unless done). Errors go to error.json."""
-    from fem.io import atomic_write_json
+    from fem.output.io import atomic_write_json
 
     folder = run_dir(runs, level_name, d)
     try:

@@ -1,4 +1,4 @@
-"""The fidelity study: the cost of each level of :mod:`fem.fidelity` and its distance to the finest.
+"""The fidelity study: the cost of each level of :mod:`fem.fidelity.levels` and its distance to the finest.
 
 A fixed set of CPPN starts (design ``d`` of the set: ``genome_for_design(stride * d,
 numpy.random.default_rng([set_seed, d]))``, as in the paper's baseline sets) is
@@ -154,8 +154,8 @@ def run_all(args: argparse.Namespace, levels: list[str]) -> None:
 
 
 def write_report(args: argparse.Namespace, levels: list[str], reference: str) -> dict:
-    from fem.fidelity import LEVELS, level
-    from fem.io import atomic_write_json, atomic_write_text
+    from fem.fidelity.levels import LEVELS, level
+    from fem.output.io import atomic_write_json, atomic_write_text
     from fem.scene import load_scene
 
     runs = Path(args.runs)
@@ -207,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
                             args.set_seed, args.stride, args.lab_repeats, args.lab_seed, not args.no_lab,
                             not args.no_end_caps)
     from fem.errors import FemError
-    from fem.fidelity import LEVELS, get_level
+    from fem.fidelity.levels import LEVELS, get_level
 
     try:
         levels = [s.strip() for s in args.levels.split(",") if s.strip()]

@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     text = json.dumps(out, indent=2)
     print(text)
     if args.out:
-        from fem.io import atomic_write_text
+        from fem.output.io import atomic_write_text
 
         atomic_write_text(Path(args.out), text + "\n")
     return 0

@@ -16,11 +16,11 @@ Every key, with its default (relative paths are relative to the config file)::
                                    # without a password in any form (user info or a query parameter such as
                                    # ?password=): loop.campaign.secrets says where the password comes from
 
-    [cost]                         # the TO cost (fem.optimize.Settings: cost, n, A, B, E_id, penalty_weight)
+    [cost]                         # the TO cost (fem.optim.optimize.Settings: cost, n, A, B, E_id, penalty_weight)
     kind = "lin"
     n = 1.0
 
-    [optimize]                     # other fem.optimize.Settings fields, for both fidelity levels
+    [optimize]                     # other fem.optim.optimize.Settings fields, for both fidelity levels
     max_iter = 100
 
     [fidelity.screening]           # required: the scene of the trials, and [optimize] overrides
@@ -28,7 +28,7 @@ Every key, with its default (relative paths are relative to the config file)::
     max_iter = 40
     [fidelity.full]                # optional (default: the screening level): promoted designs
     scene = "../scenes/gripper.toml"
-    # level = "4mm"                # a named fidelity level (fem.fidelity: 2d, 4mm, 2mm, 1mm) built from
+    # level = "4mm"                # a named fidelity level (fem.fidelity.levels: 2d, 4mm, 2mm, 1mm) built from
                                    # `scene` as its 3D base; its iteration cap unless max_iter is given
     # pressure = "darcy"           # with level: "darcy" (default) or "fixed" (the sealed-membrane load)
 
@@ -184,13 +184,13 @@ class Fidelity:
 
     name: str
     scene_path: Path
-    settings: Any  # fem.optimize.Settings
+    settings: Any  # fem.optim.optimize.Settings
     level: str | None = None
     pressure: str | None = None
 
     def load_scene(self) -> Any:
         """The scene of this level: ``scene_path`` itself, or fidelity level ``level`` built from it as base."""
-        from fem.fidelity import level_scene_dict
+        from fem.fidelity.levels import level_scene_dict
         from fem.scene import load_scene, scene_from_dict
 
         if self.level is None:
@@ -365,7 +365,7 @@ def resolve_storage(storage: str, campaign_dir: Path) -> str:
 # --- reading ---------------------------------------------------------------------------
 def _settings(table: dict, where: str, src: Path) -> Any:
     from fem.errors import FemError
-    from fem.optimize import Settings
+    from fem.optim.optimize import Settings
 
     try:
         return Settings.from_dict(table, where)
@@ -374,7 +374,7 @@ def _settings(table: dict, where: str, src: Path) -> Any:
 
 
 def _fidelities(top: _Table, base: Path, seed: int) -> tuple[Fidelity, Fidelity]:
-    from fem.optimize import Settings
+    from fem.optim.optimize import Settings
 
     cost = top.sub("cost")
     cost.check(set(_COST_KEYS))
@@ -420,7 +420,7 @@ def _level(t: _Table, name: str, scene: Path) -> tuple[Any, str | None]:
     on the 3D gripper, so that level must be 3D.
     """
     from fem.errors import FemError
-    from fem.fidelity import LEVELS, PRESSURE_MODELS, get_level, level_scene_dict
+    from fem.fidelity.levels import LEVELS, PRESSURE_MODELS, get_level, level_scene_dict
 
     if "level" not in t.data:
         if "pressure" in t.data:
@@ -602,7 +602,7 @@ def load_config(path: str | os.PathLike[str]) -> CampaignConfig:
         For a missing file, invalid TOML, an unknown key or a bad value; the message names the key.
     """
     from fem.errors import FemError
-    from fem.io import read_toml
+    from fem.output.io import read_toml
 
     src = Path(path)
     try:

@@ -8,7 +8,7 @@ resumes the checkpoint its failed twin left, and a folder with
 ``result.json`` is reused, never optimised again. Workers take the folder's
 lock (``.lock``, ``fcntl.flock``) while they optimise into it.
 
-Besides :func:`fem.run_folder.write_run`'s files a folder holds
+Besides :func:`fem.output.run_folder.write_run`'s files a folder holds
 ``genome.json`` (the CPPN genome: the design archive reads it) and
 ``campaign.json`` (which campaign, round, trial and level made it).
 """
@@ -131,10 +131,10 @@ def run_design(fidelity: Fidelity, design: TrialDesign, run_dir: str | Path, ori
     fem.errors.FemError, loop.errors.LoopError
         For a design the optimiser refuses (the caller records the trial as failed).
     """
-    from fem import optimize as fem_optimize
     from fem.analysis import Model
-    from fem.io import atomic_write_json, atomic_write_text
-    from fem.run_folder import write_run
+    from fem.optim import optimize as fem_optimize
+    from fem.output.io import atomic_write_json, atomic_write_text
+    from fem.output.run_folder import write_run
     from loop.cppn import initial_design
 
     run_dir = Path(run_dir)

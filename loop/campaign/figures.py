@@ -50,7 +50,7 @@ def save_png(fig: Any, path: Path, dpi: int = 100) -> Path:
     """Write ``fig`` as a PNG at ``path`` atomically (temporary file, then rename)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-    from fem.io import atomic_write_bytes
+    from fem.output.io import atomic_write_bytes
 
     FigureCanvasAgg(fig)
     buf = io.BytesIO()

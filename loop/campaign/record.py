@@ -108,8 +108,8 @@ def read_record(storage: Any, name: str) -> dict | None:
 
 def _fidelity(name: str, data: dict, text: str, folder: Path) -> Any:
     from fem.errors import FemError
-    from fem.io import atomic_write_text
-    from fem.optimize import Settings
+    from fem.optim.optimize import Settings
+    from fem.output.io import atomic_write_text
     from loop.campaign.config import Fidelity
 
     folder.mkdir(parents=True, exist_ok=True)

@@ -302,7 +302,7 @@ def _markdown(status: dict, table: list[str], pngs: dict[str, str], ranking: dic
 
 def write_report(paths: CampaignPaths, out: str | Path | None = None) -> dict[str, Any]:
     """Write the report files (module docstring); returns the status with ``figures`` and ``files`` added."""
-    from fem.io import atomic_write_json, atomic_write_text, json_safe
+    from fem.output.io import atomic_write_json, atomic_write_text, json_safe
     from loop.campaign import figures
 
     folder = Path(out) if out is not None else paths.report

@@ -166,7 +166,7 @@ class Campaign:
     # --- the campaign --------------------------------------------------------------------
     def start(self) -> None:
         """Create the campaign folder and record the config, or check that it matches the recorded one."""
-        from fem.io import atomic_write_json
+        from fem.output.io import atomic_write_json
         from loop.baseline import provenance
 
         with self.paths.locked():

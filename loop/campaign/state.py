@@ -171,7 +171,7 @@ class CampaignPaths:
         return data["rounds"]
 
     def write_rounds(self, rounds: list[dict]) -> None:
-        from fem.io import atomic_write_json
+        from fem.output.io import atomic_write_json
 
         with self.locked():
             atomic_write_json(self.rounds_file, {"format": FORMAT, "rounds": rounds})

@@ -119,7 +119,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     result = run_worker(args.name, url, _options(args), args.workdir, log=None if args.quiet else print,
                         poll_s=args.poll, wait_s=args.wait)
     if args.summary:
-        from fem.io import atomic_write_json, json_safe
+        from fem.output.io import atomic_write_json, json_safe
 
         atomic_write_json(Path(args.summary), json_safe(result.as_dict()))
     per = (f"{1000 * result.trial_storage_s / result.trials:.0f} ms and "
@@ -152,7 +152,7 @@ def _read_only(args: argparse.Namespace, command: str) -> object:
 
 def json_text(value: object) -> str:
     """``value`` as valid JSON (indent 2): a non-finite number becomes ``null``."""
-    from fem.io import json_safe
+    from fem.output.io import json_safe
 
     return json.dumps(json_safe(value), indent=2, allow_nan=False)
 

@@ -91,7 +91,7 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 def cmd_emulate(args: argparse.Namespace) -> int:
     """Answer a plan with the virtual lab; writes the log and a summary JSON beside it."""
-    from fem.io import atomic_write_json, json_safe
+    from fem.output.io import atomic_write_json, json_safe
     from loop.lab.outputs import writing
     from loop.lab.plan import read_plan
     from loop.lab.schema import write_log

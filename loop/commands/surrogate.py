@@ -47,7 +47,7 @@ def _registry(args: argparse.Namespace) -> Path:
 
 def _print_json(out: dict) -> None:
     """One JSON object on stdout, always valid JSON: NaN and infinities become null."""
-    from fem.io import json_safe
+    from fem.output.io import json_safe
 
     print(json.dumps(json_safe(out), indent=2, allow_nan=False, default=str))
 

@@ -1,10 +1,10 @@
 """The design archive: a folder of run folders, one per design, keyed by design id.
 
-A design id is the name of its run folder (``fem.run_folder``). The lab reads
+A design id is the name of its run folder (``fem.output.run_folder``). The lab reads
 
 * ``config.json``: the resolved scene dictionary under ``"scene"`` (the design's grid, materials, BCs);
 * ``design.npz``: ``material_map`` (grid-shaped, 0 void, k = material k of the cascade) or, without it,
-  ``r`` (the filtered variables, thresholded at 0.5 by :func:`fem.geometry.voxels.material_occupancy`),
+  ``r`` (the filtered variables, thresholded at 0.5 by :func:`fem.cad.voxels.material_occupancy`),
   and ``materials`` (names, cascade order);
 * ``result.json`` (optional): metrics with units (``strain_energy_mJ``, ``output_displacement_mm``, ...);
 * ``genome.json`` (optional): the CPPN genome that seeded the design.
@@ -151,7 +151,7 @@ def load_run_folder(path: str | Path) -> ArchivedDesign:
                         "give a folder written by gripforge optimize")
     config = _read_json(path / "config.json", "run config")
     if not isinstance(config, dict) or not isinstance(config.get("scene"), dict):
-        raise LoopError(f"{path / 'config.json'}: no 'scene' table; write the run folder with fem.run_folder")
+        raise LoopError(f"{path / 'config.json'}: no 'scene' table; write the run folder with fem.output.run_folder")
     scene_dict = config["scene"]
     try:
         with np.load(path / "design.npz", allow_pickle=False) as data:
@@ -174,11 +174,11 @@ def _material_map(arrays: dict[str, np.ndarray], path: Path) -> np.ndarray:
                             f"got dtype {mm.dtype} shape {mm.shape}")
         return mm.astype(np.int32)
     if "r" in arrays:
-        from fem.geometry.voxels import material_occupancy
+        from fem.cad.voxels import material_occupancy
 
         occ = material_occupancy(list(arrays["r"]), 0.5)
         mm = np.zeros(occ[0].shape, dtype=np.int32)
         for k, o in enumerate(occ, start=1):
             mm[o] = k
         return mm
-    raise LoopError(f"{path / 'design.npz'}: holds neither 'material_map' nor 'r'; write it with fem.run_folder")
+    raise LoopError(f"{path / 'design.npz'}: holds neither 'material_map' nor 'r'; write it with fem.output.run_folder")

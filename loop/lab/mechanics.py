@@ -103,8 +103,8 @@ class GripperMechanics:
 
     def __init__(self, scene, material_map: np.ndarray, stiffness_scale: float = 1.0) -> None:
         from fem.analysis import Model
-        from fem.elements import shape_functions, strain_displacement
-        from fem.linsolve import make_solver
+        from fem.physics.elements import shape_functions, strain_displacement
+        from fem.solve import make_solver
 
         t0 = time.perf_counter()
         if scene.dim != 3:
@@ -179,7 +179,7 @@ class GripperMechanics:
         self.dropped_elements = int(np.count_nonzero(lab > 0) - self.kept_elements.size)
 
     def _factor(self, free: np.ndarray, which: str):
-        from fem.assembly import assemble_coo
+        from fem.physics.assembly import assemble_coo
 
         g, em = self.grid, self.model.elements
         K = assemble_coo(g.element_dofs[self.kept_elements], g.n_dofs, free, em.stiffness, self.element_modulus)
@@ -206,7 +206,7 @@ class GripperMechanics:
 
     def _pressure(self, kc: np.ndarray, dc: np.ndarray) -> tuple[np.ndarray, float]:
         """Darcy field for the scene's prescribed pressures and its flow power ``p^T A p``."""
-        from fem.assembly import assemble_coo
+        from fem.physics.assembly import assemble_coo
 
         g, em, model = self.grid, self.model.elements, self.model
         en = g.element_nodes

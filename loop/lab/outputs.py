@@ -2,7 +2,7 @@
 
 The lab commands write below :data:`loop.defaults.RUNS_ROOT` unless told otherwise, creating the folders
 they need. When a write fails (a read-only folder, a full disk) the user gets one :class:`LoopError` line
-that names the path and what to do, each file is either whole or absent (:mod:`fem.io` writes atomically),
+that names the path and what to do, each file is either whole or absent (:mod:`fem.output.io` writes atomically),
 and folders the command created for the write are removed again when they are empty.
 """
 

@@ -1,6 +1,6 @@
 """Test plans: the paper's grasp protocol as a file a rig operator or controller follows.
 
-The 41 poses (Pinskier et al. 2024, section 7; METHOD.md section 8)
+The 41 poses (Pinskier et al. 2024, section 7; docs/method.md, section 14)
 ---------------------------------------------------------------------
 The paper tests, per gripper and object, "10 grasps from the centre point", then
 "for x, y in {0, 2.5, 5, 7.5, 10} mm" a translation of the end-effector, then
@@ -234,7 +234,7 @@ def plan_file_name(plan_id: str, suffix: str = ".csv") -> str:
 
 def write_plan(path: str | Path, rows: Sequence[dict[str, Any]]) -> Path:
     """Write a plan atomically: JSON lines for ``.jsonl``, CSV otherwise."""
-    from fem.io import atomic_write_text
+    from fem.output.io import atomic_write_text
 
     path = Path(path)
     if path.suffix.lower() in (".jsonl", ".ndjson"):

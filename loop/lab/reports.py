@@ -143,7 +143,7 @@ def _figure(w: float, h: float):
 
 
 def _save(fig, path: Path) -> Path:
-    from fem.io import atomic_write_bytes
+    from fem.output.io import atomic_write_bytes
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
@@ -261,7 +261,7 @@ def write_reports(table: pa.Table, out_dir: str | Path, metrics: dict[str, tuple
 def _write_into(stage: Path, out: Path, table: pa.Table, metrics: dict[str, tuple[float, float]] | None,
                 objects: Iterable[str] | None, durability_cycles: int, fit_object: str) -> dict[str, Any]:
     """Write the figures and ``report.json`` into ``stage``; the summary names them as they will be in ``out``."""
-    from fem.io import atomic_write_json
+    from fem.output.io import atomic_write_json
 
     blocks = pose_table(table, durability_cycles)
     designs = sorted({d for d, _ in blocks})

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fem.io import atomic_save_npz, atomic_write_json
+from fem.output.io import atomic_save_npz, atomic_write_json
 from loop.errors import LoopError
 from loop.lab.archive import ArchivedDesign, load_run_folder
 from loop.lab.outputs import writing

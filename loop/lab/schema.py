@@ -5,7 +5,7 @@ Columns, in stored order (the names are shared with :mod:`surrogate.schema`;
 
     design_id     str    design id = run-folder name in the design archive: letters, digits and . _ -
                          (:func:`surrogate.schema.design_id_problem`; never a path)
-    object        str    sphere | cube | coin (METHOD.md section 8)
+    object        str    sphere | cube | coin (docs/method.md, section 14)
     dx_mm, dy_mm  float  end-effector offset from the grasp centre (mm), |d| <= 50
     tx_deg, ty_deg float end-effector rotation about x, y (deg), |t| <= 90
     repeat        int    repeat index at this pose, >= 0
@@ -45,7 +45,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from fem.geometry.grasp_objects import OBJECT_DIMENSIONS
+from fem.grasp.objects import OBJECT_DIMENSIONS
 from loop.errors import LoopError
 from surrogate.schema import DESIGN_ID_RULE, design_id_problem
 
@@ -55,7 +55,7 @@ __all__ = ["ARROW_SCHEMA", "COLUMNS", "DESIGN_ID_RULE", "FAILURE_MODES", "KEY_CO
 
 SCHEMA_NAME = "gripforge.grasplog/1"
 
-#: The paper's test objects (METHOD.md section 8), dimensions in mm.
+#: The paper's test objects (docs/method.md, section 14), dimensions in mm.
 OBJECTS: dict[str, dict[str, float]] = OBJECT_DIMENSIONS
 #: Failure modes with a fixed meaning; any other lower-case word is accepted as a rig's own mode.
 FAILURE_MODES = ("", "slip", "no_contact", "torn", "leak")
@@ -340,7 +340,7 @@ def table_bytes(table: pa.Table, fmt: str = "parquet") -> bytes:
 
 def write_log(path: str | Path, table: pa.Table) -> Path:
     """Write a log atomically: CSV when the name ends in ``.csv``, Parquet otherwise."""
-    from fem.io import atomic_write_bytes
+    from fem.output.io import atomic_write_bytes
 
     path = Path(path)
     fmt = "csv" if path.suffix.lower() == ".csv" else "parquet"

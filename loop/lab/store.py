@@ -138,7 +138,7 @@ def _reason_kind(reason: str) -> str:
 
 def _write_part(path: Path, data: bytes) -> Path:
     """Write one part atomically (a temporary ``.tmp`` name, fsync, rename): the commit of an import."""
-    from fem.io import atomic_write_bytes
+    from fem.output.io import atomic_write_bytes
 
     return atomic_write_bytes(path, data)
 
@@ -480,7 +480,7 @@ class LogStore:
             self._write_manifest()
 
     def _write_quarantine(self, bad: list[BadRow], stamp: str) -> Path:
-        from fem.io import atomic_write_text
+        from fem.output.io import atomic_write_text
 
         folder = self.root / "quarantine"
         folder.mkdir(exist_ok=True)
@@ -495,7 +495,7 @@ class LogStore:
         return atomic_write_text(path, text)
 
     def _write_manifest(self) -> Path:
-        from fem.io import atomic_write_json
+        from fem.output.io import atomic_write_json
 
         parts = []
         total = 0

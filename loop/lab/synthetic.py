@@ -29,7 +29,7 @@ def pinch_gripper(grid, finger_x_mm: float = 20.0, finger_t_mm: float = 6.0, mem
 
     Parameters
     ----------
-    grid : fem.grid.Grid
+    grid : fem.mesh.grid.Grid
         A 3D half-model grid.
     finger_x_mm, finger_t_mm : float
         Inner face of the finger (distance from the mirror plane) and its thickness.
@@ -75,8 +75,8 @@ def write_design_folder(folder: str | Path, scene_dict: dict, material_map: np.n
                         genome: dict | None = None) -> Path:
     """A run folder for a hand-made design (config.json, design.npz, result.json; genome.json if given)."""
     from fem.analysis import Model
-    from fem.io import atomic_save_npz, atomic_write_json
-    from fem.run_folder import sealing_report
+    from fem.output.io import atomic_save_npz, atomic_write_json
+    from fem.output.run_folder import sealing_report
     from fem.scene import scene_from_dict
 
     folder = Path(folder)

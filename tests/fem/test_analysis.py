@@ -119,7 +119,7 @@ def test_output_spring_resists_the_output_and_keeps_gradients_exact() -> None:
 def test_auto_precision_keeps_serving_the_current_matrix_after_deciding_to_switch() -> None:
     import scipy.sparse as sp
 
-    from fem.linsolve import make_solver
+    from fem.solve import make_solver
 
     n = 200
     A = sp.diags([-np.ones(n - 1), 2.0 * np.ones(n) + 1e-3, -np.ones(n - 1)], [-1, 0, 1], format="csr")
@@ -141,7 +141,7 @@ def test_auto_precision_keeps_serving_the_current_matrix_after_deciding_to_switc
 def test_a_slightly_inexact_factor_is_polished_to_the_tolerance_and_a_bad_one_still_fails(precision) -> None:
     import scipy.sparse as sp
 
-    from fem.linsolve import make_solver
+    from fem.solve import make_solver
 
     n = 300
     A = sp.diags([-np.ones(n - 1), 2.0 * np.ones(n) + 1e-2, -np.ones(n - 1)], [-1, 0, 1], format="csr")
@@ -164,7 +164,7 @@ def test_a_slightly_inexact_factor_is_polished_to_the_tolerance_and_a_bad_one_st
 
 
 def test_polish_must_be_a_non_negative_integer() -> None:
-    from fem.linsolve import make_solver
+    from fem.solve import make_solver
 
     with pytest.raises(FemError, match="polish must be a non-negative integer"):
         make_solver(("direct", {"polish": -1}))
@@ -179,7 +179,7 @@ def test_block_pcg_stops_on_the_true_residual_not_the_drifted_recursive_one() ->
     import scipy.linalg as sl
     import scipy.sparse as sp
 
-    from fem.linsolve.refine import block_pcg
+    from fem.solve.refine import block_pcg
 
     rng = np.random.default_rng(0)
     n = 200
@@ -207,7 +207,7 @@ def test_block_pcg_stops_on_the_true_residual_not_the_drifted_recursive_one() ->
 def test_auto_precision_tries_the_float32_factor_again_after_retry_single_matrices() -> None:
     import scipy.sparse as sp
 
-    from fem.linsolve import make_solver
+    from fem.solve import make_solver
 
     n = 200
     hard = sp.diags([-np.ones(n - 1), 2.0 * np.ones(n) + 1e-3, -np.ones(n - 1)], [-1, 0, 1], format="csr")

@@ -1,4 +1,4 @@
-"""Pattern assembly (fem.assembly): equal to the naive COO assembly, and the pattern is reused."""
+"""Pattern assembly (fem.physics.assembly): equal to the naive COO assembly, and the pattern is reused."""
 
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from fem.assembly import PatternAssembler, assemble_coo
-from fem.elements import ElementMatrices
-from fem.grid import Grid
-from fem.linsolve import pardiso
+from fem.mesh.grid import Grid
+from fem.physics.assembly import PatternAssembler, assemble_coo
+from fem.physics.elements import ElementMatrices
+from fem.solve import pardiso
 
 CASES = {
     "2d": (Grid((5, 3), (1.0, 0.5)), "plane_stress"),
@@ -127,7 +127,7 @@ def test_pardiso_keeps_its_symbolic_analysis_across_assemblies_of_one_pattern() 
         return call(phase, *args)
 
     solver._call = spy
-    kept = []  # as in fem.linsolve.base, the previous matrix is alive when the next one arrives
+    kept = []  # as in fem.solve.base, the previous matrix is alive when the next one arrives
     for scale in (1.0, 2.0, 3.0):
         kept.append(asm.assemble(np.full(grid.n_elements, scale)))
         solver.factor(kept[-1])

@@ -1,4 +1,4 @@
-"""Element matrices (fem.elements) against closed forms, quadrature, patch tests and beam theory.
+"""Element matrices (fem.physics.elements) against closed forms, quadrature, patch tests and beam theory.
 
 Every reference here is computed independently of the 2x2(x2) Gauss rule the
 module uses: the classic 88-line code's unit-square stiffness, 1D
@@ -15,8 +15,10 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
 
-from fem.assembly import PatternAssembler, assemble_coo
-from fem.elements import (
+from fem.errors import FemError
+from fem.mesh.grid import Grid
+from fem.physics.assembly import PatternAssembler, assemble_coo
+from fem.physics.elements import (
     ElementMatrices,
     corner_offsets,
     elasticity_matrix,
@@ -24,8 +26,6 @@ from fem.elements import (
     shape_functions,
     strain_displacement,
 )
-from fem.errors import FemError
-from fem.grid import Grid
 
 BOXES = [(1.0, 1.0), (2.0, 0.5), (0.3, 1.7), (1.0, 1.0, 1.0), (2.0, 0.5, 1.25), (0.4, 1.1, 0.7)]
 

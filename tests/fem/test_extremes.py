@@ -32,9 +32,9 @@ import numpy as np
 import pytest
 
 from fem.analysis import Model
-from fem.costs import CostFunction
 from fem.errors import FemError
-from fem.optimize import Settings, optimize
+from fem.optim.optimize import Settings, optimize
+from fem.physics.costs import CostFunction
 from fem.scene import scene_from_dict
 from tests.fem.scenes import small_gripper
 

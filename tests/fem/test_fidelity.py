@@ -7,13 +7,13 @@ import pytest
 
 from fem.analysis import Model
 from fem.errors import FemError
-from fem.fidelity import LEVELS, extrusion_level, get_level, level, level_scene_dict, resample_design
-from fem.filters import DensityFilter
-from fem.regrid import regrid_scene_dict
-from fem.resample import overlap_weights
+from fem.fidelity.levels import LEVELS, extrusion_level, get_level, level, level_scene_dict, resample_design
+from fem.fidelity.regrid import regrid_scene_dict
+from fem.fidelity.resample import overlap_weights
+from fem.fidelity.section import section_scene_dict, section_selector
+from fem.physics.filters import DensityFilter
+from fem.physics.sealed_load import sealed_scene_dict
 from fem.scene import load_scene, scene_from_dict
-from fem.sealed_load import sealed_scene_dict
-from fem.section import section_scene_dict, section_selector
 from loop.cppn import genome_for_design, initial_design
 from tests.fem.scenes import small_gripper
 
@@ -245,7 +245,7 @@ def test_resample_design_errors_name_the_problem(setups):
         resample_design(np.zeros((3, 10)), g2, g4)
     with pytest.raises(FemError, match="section must be one of"):
         resample_design(np.zeros((3, g2.n_elements)), g2, (25, 50), section="max")
-    from fem.grid import Grid
+    from fem.mesh.grid import Grid
 
     with pytest.raises(FemError, match="same domain"):
         resample_design(np.zeros((3, g2.n_elements)), g2, Grid((12, 12, 25), (1.0, 1.0, 1.0)))

@@ -1,4 +1,4 @@
-"""The cone density filter (fem.filters) against a brute-force O(n^2) construction."""
+"""The cone density filter (fem.physics.filters) against a brute-force O(n^2) construction."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from fem.errors import FemError
-from fem.filters import DensityFilter
-from fem.grid import Grid
+from fem.mesh.grid import Grid
+from fem.physics.filters import DensityFilter
 
 GRIDS = {
     "2d": Grid((6, 4), (1.0, 1.0)),

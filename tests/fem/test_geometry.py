@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from fem.errors import FemError
-from fem.geometry import (
+from fem.cad import (
     StepUnavailableError,
     boxes_to_mesh,
     cover_counts,
@@ -26,6 +25,7 @@ from fem.geometry import (
     write_step,
     write_stl,
 )
+from fem.errors import FemError
 
 NS = {"m": "http://schemas.microsoft.com/3dmanufacturing/core/2015/02"}
 

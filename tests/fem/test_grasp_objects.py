@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fem.geometry.grasp_objects import approach_height, make_object, pose_transform
+from fem.grasp.objects import approach_height, make_object, pose_transform
 
 
 def _reference(obj, points, centre_xy, rotation, lift, clearance, step, cap=np.inf) -> float:

@@ -1,4 +1,4 @@
-"""Atomic writes and CSV histories (fem.io)."""
+"""Atomic writes and CSV histories (fem.output.io)."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fem import io as fio
 from fem.errors import FemError
-from fem.io import (
+from fem.output import io as fio
+from fem.output.io import (
     append_csv_row,
     atomic_open,
     atomic_save_npz,
@@ -222,7 +222,7 @@ def test_read_missing_csv_is_clear_error(tmp_path: Path) -> None:
 
 
 def test_atomic_write_with_keeps_old_file_on_failure(tmp_path):
-    from fem.io import atomic_write_with
+    from fem.output.io import atomic_write_with
 
     target = tmp_path / "f.step"
     target.write_bytes(b"old")
@@ -241,7 +241,7 @@ def test_atomic_write_with_keeps_old_file_on_failure(tmp_path):
 
 
 def test_json_safe_stores_non_finite_numbers_as_null(tmp_path):
-    from fem.io import atomic_write_json, json_safe
+    from fem.output.io import atomic_write_json, json_safe
 
     data = {"cost": float("nan"), "life": float("inf"), "ok": 1.5, "nested": [{"x": -float("inf")}, 2], "s": "a"}
     with pytest.raises(FemError, match="NaN or Infinity"):

@@ -1,4 +1,4 @@
-"""The material library and the cascading multi-material SIMP law (fem.materials, docs/method.md, section 2)."""
+"""The material library and the cascading multi-material SIMP law (fem.physics.materials, docs/method.md, section 2)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fem.errors import FemError
-from fem.materials import LIBRARY, SimpInterpolation, material
+from fem.physics.materials import LIBRARY, SimpInterpolation, material
 
 EMIN = 1e-6
 THREE = ("A-30", "A-85", "A-95")

@@ -9,10 +9,10 @@ import pytest
 from scipy.optimize import minimize as scipy_minimize
 
 from fem.errors import FemError
-from fem.mma import MMA
-from fem.mma_subproblem import Subproblem, _InteriorPoint, solve_subproblem
-from fem.nlopt_mma import NloptCCSA, _Evaluations
-from fem.optimizers import METHODS, minimize
+from fem.optim.mma import MMA
+from fem.optim.mma_subproblem import Subproblem, _InteriorPoint, solve_subproblem
+from fem.optim.nlopt_mma import NloptCCSA, _Evaluations
+from fem.optim.optimizers import METHODS, minimize
 
 # --- the test problems of docs/peer-checks.md, section 3 ----------------------------------------
 SPHERE_CENTRES = np.array([[5.0, 2.0, 1.0], [3.0, 4.0, 3.0]])

@@ -1,4 +1,4 @@
-"""The optimisation loop (fem.optimize): reference problems, own MMA against NLopt, stopping and failure.
+"""The optimisation loop (fem.optim.optimize): reference problems, own MMA against NLopt, stopping and failure.
 
 Small grids only: a 20 x 10 plane-stress cantilever, top3d's cantilever at 30 x 2 x 10 and TOPress's
 arch at 60 x 30, all with exact double-precision factors.
@@ -18,10 +18,10 @@ from scipy import ndimage
 
 from fem.analysis import Model
 from fem.errors import FemError
-from fem.linsolve import make_solver
-from fem.optimize import STATUSES, Settings, optimize
-from fem.run_folder import write_run
+from fem.optim.optimize import STATUSES, Settings, optimize
+from fem.output.run_folder import write_run
 from fem.scene import scene_from_dict
+from fem.solve import make_solver
 from tests.fem.scenes import DOUBLE, small_gripper
 
 SCENES = Path(__file__).resolve().parents[2] / "experiments" / "scenes"
@@ -232,7 +232,7 @@ def _history(costs, change=0.05):
 
 
 def test_stopping_rules_on_synthetic_histories() -> None:
-    from fem.optimize import _stopping_rule
+    from fem.optim.optimize import _stopping_rule
 
     s = Settings(diverge_window=3, stall_window=100, change_tol=0.01)
     rising = [1.0, 0.5, 0.6, 0.7, 1.1]
@@ -446,7 +446,7 @@ def test_a_checkpoint_of_another_run_is_ignored(tmp_path: Path) -> None:
 
 
 def test_a_settled_cost_counts_as_converged_only_when_feasible() -> None:
-    from fem.optimize import _stopping_rule
+    from fem.optim.optimize import _stopping_rule
 
     s = Settings(cost_tol=1e-3, cost_window=5, stall_window=100)
     settled = [-10.0, -50.0, -99.95, -100.0, -99.99, -100.02, -100.01]

@@ -1,7 +1,7 @@
-"""One contract every optimiser behind :func:`fem.optimizers.minimize` passes, in the manner of ``ModelContract``.
+"""One contract every optimiser behind :func:`fem.optim.optimizers.minimize` passes, in the manner of ``ModelContract``.
 
-The methods are discovered from the code (:data:`fem.optimizers.METHODS`, which must list every optimiser
-the optimisation loop offers, :data:`fem.optimize.OPTIMIZERS`), so a new method runs the whole contract:
+The methods are discovered from the code (:data:`fem.optim.optimizers.METHODS`, which must list every optimiser
+the optimisation loop offers, :data:`fem.optim.optimize.OPTIMIZERS`), so a new method runs the whole contract:
 
 * on a convex quadratic with one active linear constraint and both bounds active somewhere, the method
   reaches the known optimum (from a feasible and from an infeasible start) and says ``converged``;
@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from fem.errors import FemError
-from fem.optimize import OPTIMIZERS
-from fem.optimizers import METHODS, STATUSES, OptimizeResult, minimize
+from fem.optim.optimize import OPTIMIZERS
+from fem.optim.optimizers import METHODS, STATUSES, OptimizeResult, minimize
 
 #: min sum (x - T)^2 s.t. sum x <= V, 0 <= x <= 1: x = clip(T - mu, 0, 1) with sum x = V, which for
 #: mu = 1/3 keeps x_0 at its upper bound, x_4 and x_5 at the lower one and x_1..x_3 inside.

@@ -1,4 +1,4 @@
-"""Convergence and design-slice plots (fem.plots)."""
+"""Convergence and design-slice plots (fem.output.plots)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytest
 from matplotlib.image import imread
 
 from fem.errors import FemError
-from fem.io import append_csv_row, read_csv_rows
-from fem.plots import material_map, plot_convergence, plot_design_slices
+from fem.output.io import append_csv_row, read_csv_rows
+from fem.output.plots import material_map, plot_convergence, plot_design_slices
 
 
 def _history(n: int = 30) -> dict[str, list[float]]:

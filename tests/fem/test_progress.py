@@ -1,4 +1,4 @@
-"""Iteration progress reporting (fem.progress)."""
+"""Iteration progress reporting (fem.output.progress)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import re
 import pytest
 
 from fem.errors import FemError
-from fem.progress import Progress
+from fem.output.progress import Progress
 
 
 class FakeClock:

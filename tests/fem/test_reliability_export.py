@@ -16,8 +16,8 @@ import pytest
 import trimesh
 from scipy.ndimage import label
 
-from fem.geometry import boxes_to_mesh, cuboid_cover, material_meshes, occupancy_mesh, write_3mf, write_stl
-from fem.geometry.sheets import separate_sheets, triangles_intersect
+from fem.cad import boxes_to_mesh, cuboid_cover, material_meshes, occupancy_mesh, write_3mf, write_stl
+from fem.cad.sheets import separate_sheets, triangles_intersect
 
 H = (0.5, 0.75, 1.25)  # distinct per axis
 ORIGIN = (-3.0, 1.0, 7.5)

@@ -17,12 +17,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import fem.io
+import fem.output.io
 from fem.errors import FemError
-from fem.io import atomic_write_json, read_npz_array, read_toml
-from fem.optimize import Settings, optimize
-from fem.plots import CONVERGENCE_METRICS
-from fem.progress import Progress
+from fem.optim.optimize import Settings, optimize
+from fem.output.io import atomic_write_json, read_npz_array, read_toml
+from fem.output.plots import CONVERGENCE_METRICS
+from fem.output.progress import Progress
 from fem.scene import load_scene, scene_from_dict
 from tests.fem.scenes import small_gripper
 
@@ -98,13 +98,14 @@ def test_disk_full_while_writing_names_the_destination_and_leaves_no_temp(tmp_pa
     def full(fd: int) -> None:
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(fem.io.os, "fsync", full)
+    monkeypatch.setattr(fem.output.io.os, "fsync", full)
     target = tmp_path / "result.json"
     with pytest.raises(OSError) as err:
         atomic_write_json(target, {"a": 1})
     assert err.value.errno == errno.ENOSPC
     assert err.value.filename == str(target)
-    assert "ENOSPC" in fem.io.describe_os_error(err.value) and str(target) in fem.io.describe_os_error(err.value)
+    described = fem.output.io.describe_os_error(err.value)
+    assert "ENOSPC" in described and str(target) in described
     assert list(tmp_path.iterdir()) == []
 
 
@@ -152,8 +153,8 @@ def test_the_1mm_fidelity_level_is_estimated_below_24_gb() -> None:
     """250,000 hexes, 788,103 dofs: about 20 GB (assembly 11.5, float64 factor bound 14.6, Darcy 3.2)."""
     import psutil
 
-    from fem.fidelity import level, level_scene_dict
-    from fem.grid import Grid
+    from fem.fidelity.levels import level, level_scene_dict
+    from fem.mesh.grid import Grid
 
     data = level_scene_dict("1mm", REPO / "experiments/scenes/gripper.toml")
     grid = Grid(tuple(data["grid"]["shape"]), (1.0, 1.0, 1.0))
@@ -204,7 +205,7 @@ def test_infinite_settings_are_refused_by_key(name: str) -> None:
 
 
 def test_default_cost_follows_the_scene() -> None:
-    from fem.optimize import default_cost
+    from fem.optim.optimize import default_cost
 
     assert default_cost(load_scene(REPO / "experiments/scenes/topress_arch.toml")) == "compliance"
     assert default_cost(load_scene(REPO / "experiments/scenes/gripper_4mm.toml")) == "lin"
@@ -246,7 +247,7 @@ def test_convergence_panels_have_units() -> None:
 
 
 def test_convergence_title_says_the_status_in_words() -> None:
-    from fem.run_folder import convergence_title
+    from fem.output.run_folder import convergence_title
 
     scene = scene_from_dict(_gripper())
     design = optimize(scene, scene.uniform_design(), SETTINGS, progress=False)
@@ -258,7 +259,7 @@ def test_convergence_title_says_the_status_in_words() -> None:
 
 
 def test_run_folder_names_the_keys_that_differ_and_resumes_the_same_run(tmp_path: Path) -> None:
-    from fem.run_folder import RunFolder
+    from fem.output.run_folder import RunFolder
 
     scene = scene_from_dict(_gripper())
     x0 = scene.uniform_design()
@@ -277,7 +278,7 @@ def test_run_folder_names_the_keys_that_differ_and_resumes_the_same_run(tmp_path
 
 
 def test_run_folder_that_could_not_start_is_removed(tmp_path: Path) -> None:
-    from fem.run_folder import RunFolder
+    from fem.output.run_folder import RunFolder
 
     scene = scene_from_dict(_gripper())
     folder = RunFolder(tmp_path / "a" / "b")
@@ -288,7 +289,7 @@ def test_run_folder_that_could_not_start_is_removed(tmp_path: Path) -> None:
 
 
 def test_non_utf8_history_csv_is_one_femerror(tmp_path: Path) -> None:
-    from fem.io import read_csv_rows
+    from fem.output.io import read_csv_rows
 
     path = tmp_path / "history.csv"
     path.write_bytes(b"iteration,cost\n0,\xff\n")

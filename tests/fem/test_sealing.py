@@ -1,4 +1,4 @@
-"""Sealing check (fem.sealing): does solid separate the vacuum port from the atmosphere?"""
+"""Sealing check (fem.physics.sealing): does solid separate the vacuum port from the atmosphere?"""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fem.errors import FemError
-from fem.sealing import check_sealing, face_names
+from fem.physics.sealing import check_sealing, face_names
 
 NX, NY, NZ = 6, 4, 5
 ATM_3D = ("xmax", "ymin", "ymax", "zmin")  # xmin is the symmetry plane

@@ -1,4 +1,4 @@
-"""Grid numbering (fem.grid) and named selectors (fem.selectors): counts, grammar, errors, conventions."""
+"""Grid numbering (fem.mesh.grid) and named selectors (fem.mesh.selectors): counts, grammar, errors, conventions."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from fem.errors import FemError
-from fem.grid import Grid
-from fem.selectors import Box, Everywhere, Face, Plane, Predicate, parse_selector
+from fem.mesh.grid import Grid
+from fem.mesh.selectors import Box, Everywhere, Face, Plane, Predicate, parse_selector
 
 # 4 x 3 x 2 elements of unequal sizes: lengths (4, 6, 1) mm
 G3 = Grid((4, 3, 2), (1.0, 2.0, 0.5))

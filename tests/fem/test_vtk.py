@@ -1,4 +1,4 @@
-"""VTK ImageData export (fem.vtk): the x-fastest convention locked by asymmetric fields."""
+"""VTK ImageData export (fem.output.vtk): the x-fastest convention locked by asymmetric fields."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from fem.errors import FemError
-from fem.grid import Grid
-from fem.vtk import read_vti, write_grid_vti, write_vti
+from fem.mesh.grid import Grid
+from fem.output.vtk import read_vti, write_grid_vti, write_vti
 
 SHAPE = (5, 3, 2)
 SPACING = (0.5, 1.0, 2.0)

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import fem.optimize
-from fem.progress import Progress
+import fem.optim.optimize
+from fem.output.progress import Progress
 from fem.scene import load_scene as scene_of
 from loop.baseline import design_genome, initial_variables, load_config, parse_designs, run_set
 from loop.cppn import Genome, layers_for_design
@@ -128,18 +128,18 @@ class _Interrupt(Progress):
 
 def test_a_half_finished_design_resumes_from_its_checkpoint(tmp_path, monkeypatch):
     cfg = load_config(write_set_config(tmp_path, designs=1, max_iter=6))  # checkpoint every 2 iterations
-    real = fem.optimize.optimize
+    real = fem.optim.optimize.optimize
     seen: list[int] = []
 
     def optimize(scene, x0, settings, out_dir=None, progress=True, model=None, stop_at=None):
         return real(scene, x0, settings, out_dir=out_dir, progress=_Interrupt(stop_at, seen), model=model)
 
-    monkeypatch.setattr(fem.optimize, "optimize", lambda *a, **k: optimize(*a, **k, stop_at=5))
+    monkeypatch.setattr(fem.optim.optimize, "optimize", lambda *a, **k: optimize(*a, **k, stop_at=5))
     with pytest.raises(KeyboardInterrupt):
         run_set(cfg, workers=1, log=None)
     ddir = cfg.design_dir(0)
     assert (ddir / "checkpoint.npz").is_file() and not (ddir / "result.json").exists()
-    monkeypatch.setattr(fem.optimize, "optimize", lambda *a, **k: optimize(*a, **k, stop_at=None))
+    monkeypatch.setattr(fem.optim.optimize, "optimize", lambda *a, **k: optimize(*a, **k, stop_at=None))
     report = run_set(cfg, workers=1, log=None)
     assert seen == [1, 2, 3, 4, 5, 5, 6]  # the second session starts after the checkpoint of iteration 4
     assert report.ran == [0] and report.rows[0]["iterations"] == 6

@@ -13,7 +13,7 @@ from pathlib import Path
 import optuna
 import pytest
 
-import fem.optimize
+import fem.optim.optimize
 from loop import cli
 from loop.campaign.config import load_config
 from loop.campaign.runner import run_campaign
@@ -29,14 +29,14 @@ COMMANDS = ("loop.commands.campaign",)
 
 
 def _counting(monkeypatch_or_mp, calls: list):
-    """Wrap fem.optimize.optimize so that every call records its run folder's name."""
-    real = fem.optimize.optimize
+    """Wrap fem.optim.optimize.optimize so that every call records its run folder's name."""
+    real = fem.optim.optimize.optimize
 
     def counted(scene, x0, settings=None, out_dir=None, **kwargs):
         calls.append(Path(out_dir).name)
         return real(scene, x0, settings, out_dir=out_dir, **kwargs)
 
-    monkeypatch_or_mp.setattr(fem.optimize, "optimize", counted)
+    monkeypatch_or_mp.setattr(fem.optim.optimize, "optimize", counted)
     return real
 
 
@@ -178,7 +178,7 @@ class _Killed(BaseException):
 def test_a_campaign_killed_during_a_trial_resumes_without_repeating_finished_work(tmp_path, monkeypatch):
     cfg = load_config(write_campaign(tmp_path, name="crash", rounds=1))
     calls: list[str] = []
-    real = fem.optimize.optimize
+    real = fem.optim.optimize.optimize
 
     def dies_on_the_second_run(scene, x0, settings=None, out_dir=None, **kwargs):
         calls.append(Path(out_dir).name)
@@ -187,14 +187,14 @@ def test_a_campaign_killed_during_a_trial_resumes_without_repeating_finished_wor
             raise _Killed  # after the TO, before its run folder is written: the checkpoint is there
         return design
 
-    monkeypatch.setattr(fem.optimize, "optimize", dies_on_the_second_run)
+    monkeypatch.setattr(fem.optim.optimize, "optimize", dies_on_the_second_run)
     with pytest.raises(_Killed):
         run_campaign(cfg, log=None)
     killed = calls[1]
     assert not (cfg.campaign_dir / "designs" / killed / "result.json").is_file()
     assert (cfg.campaign_dir / "designs" / killed / "checkpoint.npz").is_file()
     calls.clear()
-    monkeypatch.setattr(fem.optimize, "optimize", real)
+    monkeypatch.setattr(fem.optim.optimize, "optimize", real)
     _counting(monkeypatch, calls)
     run_campaign(cfg, log=None)
     study = _study(cfg, 1)
@@ -213,10 +213,10 @@ def test_a_campaign_killed_during_a_trial_resumes_without_repeating_finished_wor
 KILLER = """
 import os, signal, sys
 from pathlib import Path
-import fem.optimize
+import fem.optim.optimize
 from loop import cli
 
-real_save = fem.optimize._Loop.save
+real_save = fem.optim.optimize._Loop.save
 folders = []
 
 def save(self, path, *args, **kwargs):
@@ -227,7 +227,7 @@ def save(self, path, *args, **kwargs):
     if len(folders) == 2 and self.iteration == 2:
         os.kill(os.getpid(), signal.SIGKILL)  # mid-TO of the second trial, its checkpoint at iteration 2 written
 
-fem.optimize._Loop.save = save
+fem.optim.optimize._Loop.save = save
 cli.COMMAND_MODULES = ("loop.commands.campaign",)
 sys.exit(cli.main(["campaign", "run", sys.argv[1], "--quiet"]))
 """
@@ -297,17 +297,17 @@ def test_the_open_loop_with_a_rig_writes_the_plan_waits_and_imports_the_logs(tmp
 WORKER = """
 import os, sys
 from pathlib import Path
-import fem.optimize
+import fem.optim.optimize
 from loop import cli
 
-real = fem.optimize.optimize
+real = fem.optim.optimize.optimize
 
 def logged(scene, x0, settings=None, out_dir=None, **kwargs):
     with open(sys.argv[2], "a") as fh:
         fh.write(f"{os.getpid()} {Path(out_dir).name}\\n")
     return real(scene, x0, settings, out_dir=out_dir, **kwargs)
 
-fem.optimize.optimize = logged
+fem.optim.optimize.optimize = logged
 cli.COMMAND_MODULES = ("loop.commands.campaign",)
 sys.exit(cli.main(["campaign", "run", sys.argv[1], "--quiet"]))
 """

@@ -265,9 +265,9 @@ def test_a_worker_rebuilds_the_config_and_names_run_folders_as_the_coordinator_d
     cfg = load_config(write_campaign(tmp_path / "coordinator", name="pub"))
     storage = optuna.storages.InMemoryStorage()
     assert read_record(storage, "pub") is None
-    publish_campaign(storage, cfg, ClusterOptions(stale_after_s=30.0), "/shared/artifacts", {"host": "c"})
+    publish_campaign(storage, cfg, ClusterOptions(stale_after_s=30.0), "/mnt/artifacts", {"host": "c"})
     record = read_record(storage, "pub")
-    assert record["options"] == {"stale_after_s": 30.0, "heartbeat_s": 6.0, "artifacts": "/shared/artifacts"}
+    assert record["options"] == {"stale_after_s": 30.0, "heartbeat_s": 6.0, "artifacts": "/mnt/artifacts"}
     assert record["state"] == "running"
     wcfg = worker_config(record, tmp_path / "worker", "postgresql://lab@db/gf")
     assert wcfg.campaign_dir == (tmp_path / "worker" / "pub").resolve()
@@ -310,12 +310,12 @@ def test_a_database_restart_is_survived_by_retrying(postgres, monkeypatch):
 LOGGED = """
 import os, signal, sys
 from pathlib import Path
-import fem.optimize
-import fem.run_folder
+import fem.optim.optimize
+import fem.output.run_folder
 from loop import cli
 
 log, role = sys.argv[1], sys.argv[2]
-real, real_save = fem.optimize.optimize, fem.optimize._Loop.save
+real, real_save = fem.optim.optimize.optimize, fem.optim.optimize._Loop.save
 
 def note(word, name):
     with open(log, "a") as fh:
@@ -333,9 +333,10 @@ def save(self, path, *args, **kwargs):
         note("kill", Path(path).parent.name)
         os.kill(os.getpid(), signal.SIGKILL)
 
-fem.optimize.optimize = logged
-fem.optimize._Loop.save = save
-fem.run_folder.plot_convergence = fem.run_folder.plot_design_slices = lambda *a, **k: None  # see _no_plots
+fem.optim.optimize.optimize = logged
+fem.optim.optimize._Loop.save = save
+import fem.output.run_folder as run_folder
+run_folder.plot_convergence = run_folder.plot_design_slices = lambda *a, **k: None  # see _no_plots
 cli.COMMAND_MODULES = ("loop.commands.campaign",)
 sys.exit(cli.main(sys.argv[3:]))
 """
@@ -343,10 +344,10 @@ sys.exit(cli.main(sys.argv[3:]))
 
 def _no_plots(mp: pytest.MonkeyPatch) -> None:
     """No PNGs in run folders: three quarters of a tiny TO's time, and nothing here looks at them."""
-    import fem.run_folder
+    import fem.output.run_folder
 
     for name in ("plot_convergence", "plot_design_slices"):
-        mp.setattr(fem.run_folder, name, lambda *a, **k: None)
+        mp.setattr(fem.output.run_folder, name, lambda *a, **k: None)
 
 
 def _fleet_config(folder: Path, name: str, top: str) -> Path:

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fem.io import read_csv_rows
+from fem.output.io import read_csv_rows
+from fem.output.vtk import read_vti
 from fem.scene import scene_from_dict
-from fem.vtk import read_vti
 from loop.cli import main
 from tests.fem.scenes import small_gripper
 
@@ -98,10 +98,10 @@ def _env() -> dict:
 KILL_AT = 6
 VICTIM = f"""
 import sys, time
-import fem.optimize
+import fem.optim.optimize
 from loop.cli import main
 
-save = fem.optimize.atomic_save_npz
+save = fem.optim.optimize.atomic_save_npz
 
 def save_then_hold(path, **arrays):
     save(path, **arrays)
@@ -109,7 +109,7 @@ def save_then_hold(path, **arrays):
         open(sys.argv[1], "w").close()
         time.sleep(600)
 
-fem.optimize.atomic_save_npz = save_then_hold
+fem.optim.optimize.atomic_save_npz = save_then_hold
 sys.exit(main(sys.argv[2:]))
 """
 

@@ -237,7 +237,7 @@ def test_three_d_design_copies_pattern_along_y():
 
 
 def test_initial_design_accepts_a_grid_object():
-    from fem.grid import Grid
+    from fem.mesh.grid import Grid
 
     g = random_genome(np.random.default_rng(6), 1)
     (a,) = initial_design(g, Grid((8, 3, 5), (1.0, 1.0, 1.0)), [0.25])

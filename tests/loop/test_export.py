@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from fem.geometry import step_available
-from fem.io import atomic_save_npz, atomic_write_json
-from fem.vtk import read_vti
+from fem.cad import step_available
+from fem.output.io import atomic_save_npz, atomic_write_json
+from fem.output.vtk import read_vti
 from loop.errors import LoopError
 from loop.export import export_run
 from tests.loop.tiny import fields_from_map, gripforge, tiny_scene_dict

@@ -95,17 +95,17 @@ def test_a_crash_mid_import_leaves_the_store_as_it_was(tmp_path, monkeypatch, wh
 
 
 def test_a_crash_inside_the_atomic_write_leaves_no_part(tmp_path, monkeypatch):
-    import fem.io
+    import fem.output.io
 
     st = LogStore(tmp_path / "store")
-    real_replace = fem.io.os.replace
+    real_replace = fem.output.io.os.replace
 
     def replace(src, dst):
         if str(dst).endswith(".parquet"):
             raise OSError("disk full")
         return real_replace(src, dst)
 
-    monkeypatch.setattr(fem.io.os, "replace", replace)
+    monkeypatch.setattr(fem.output.io.os, "replace", replace)
     with pytest.raises(LoopError, match="disk full"):  # a failed write is one line, not a traceback
         st.import_files([write_csv_log(tmp_path / "log.csv", [good_row()])])
     assert st.parts() == [] and st.read().num_rows == 0

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import fem.io
+import fem.output.io
 from loop.cli import main
 from tests.fem.scenes import small_gripper
 from tests.loop.test_cli_optimize import toml_dumps
@@ -124,7 +124,7 @@ def test_full_disk_is_one_line_naming_the_path_and_leaves_no_folder(tmp_path: Pa
     def full(fd: int) -> None:
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(fem.io.os, "fsync", full)
+    monkeypatch.setattr(fem.output.io.os, "fsync", full)
     out = tmp_path / "runs" / "R"
     rc, _, err = _run(capsys, "optimize", scene, "--settings", settings, "--out", out)
     line = _one_line(err)
@@ -138,7 +138,7 @@ def test_read_only_folder_is_one_line(tmp_path: Path, scene: Path, settings: Pat
     def read_only(*args, dir=None, **kwargs):  # noqa: A002 - tempfile.mkstemp's own name
         raise OSError(errno.EROFS, "Read-only file system", str(Path(dir) / ".tmp"))
 
-    monkeypatch.setattr(fem.io.tempfile, "mkstemp", read_only)
+    monkeypatch.setattr(fem.output.io.tempfile, "mkstemp", read_only)
     out = tmp_path / "R"
     rc, _, err = _run(capsys, "optimize", scene, "--settings", settings, "--out", out)
     line = _one_line(err)

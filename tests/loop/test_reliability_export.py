@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import trimesh
 
-import fem.geometry.meshes as meshes
+import fem.cad.meshes as meshes
 from tests.loop.test_export import NAMES, SHAPE, run_folder
 from tests.loop.tiny import gripforge
 

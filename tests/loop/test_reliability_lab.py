@@ -333,7 +333,7 @@ def test_import_into_a_store_below_a_file_is_one_line(tmp_path, monkeypatch, cap
 
 
 def test_report_into_a_full_folder_is_one_line_and_leaves_the_old_report(tmp_path, monkeypatch, capsys):
-    import fem.io
+    import fem.output.io
 
     _lab(monkeypatch)
     good, _ = validate_rows([good_row(repeat=str(r)) for r in range(2)], COLUMN_NAMES)
@@ -342,7 +342,7 @@ def test_report_into_a_full_folder_is_one_line_and_leaves_the_old_report(tmp_pat
     rc = cli.main(["lab", "report", str(log), "--out", str(out)])
     assert rc == 0
     before = _snapshot(out)
-    real = fem.io.atomic_write_bytes
+    real = fem.output.io.atomic_write_bytes
     calls = {"n": 0}
 
     def second_fails(path, data):
@@ -351,7 +351,7 @@ def test_report_into_a_full_folder_is_one_line_and_leaves_the_old_report(tmp_pat
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
         return real(path, data)
 
-    monkeypatch.setattr(fem.io, "atomic_write_bytes", second_fails)
+    monkeypatch.setattr(fem.output.io, "atomic_write_bytes", second_fails)
     capsys.readouterr()
     rc = cli.main(["lab", "report", str(log), "--out", str(out)])
     _one_line_error(capsys, rc, "no space left")
@@ -364,11 +364,11 @@ def test_report_into_a_full_folder_is_one_line_and_leaves_the_old_report(tmp_pat
 
 
 def test_plan_into_a_read_only_folder_is_one_line(tmp_path, monkeypatch, capsys):
-    import fem.io
+    import fem.output.io
 
     _lab(monkeypatch)
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(fem.io, "atomic_write_text", _fail(errno.EACCES))
+    monkeypatch.setattr(fem.output.io, "atomic_write_text", _fail(errno.EACCES))
     rc = cli.main(["lab", "plan", "d1", "--objects", "sphere", "--repeats", "1", "--out", str(tmp_path / "p.csv")])
     _one_line_error(capsys, rc, "permission denied")
     rc = cli.main(["lab", "plan", "d1", "--objects", "sphere", "--repeats", "1"])  # the default place
@@ -377,13 +377,13 @@ def test_plan_into_a_read_only_folder_is_one_line(tmp_path, monkeypatch, capsys)
 
 
 def test_emulate_writes_the_log_and_its_summary_as_a_pair(archive, tmp_path, monkeypatch, capsys):
-    import fem.io
+    import fem.output.io
     import loop.lab.virtual as virtual
 
     _lab(monkeypatch)
     good, _ = validate_rows([good_row(design_id="d1")], COLUMN_NAMES)
     monkeypatch.setattr(virtual, "emulate", lambda plan, archive, cfg, seed: (rows_to_table(good), []))
-    monkeypatch.setattr(fem.io, "atomic_write_json", _fail(errno.ENOSPC))
+    monkeypatch.setattr(fem.output.io, "atomic_write_json", _fail(errno.ENOSPC))
     plan = write_plan(tmp_path / "plan.csv", build_plan(["d1"], objects=["sphere"], repeats=1, poses="centre",
                                                         durability_cycles=None))
     rc = cli.main(["lab", "emulate", str(plan), "--designs", str(archive)])

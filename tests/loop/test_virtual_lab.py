@@ -280,12 +280,12 @@ def test_a_zero_pivot_gets_a_weak_foundation_instead_of_stopping_the_plan(monkey
     """PARDISO stops at a zero pivot when the thresholded structure is a mechanism (two designs of the 100-design
     surrogate set did); the lab then factors K + 1e-9 max(diag K) I. The first factorisation is made to fail as
     PARDISO did there."""
-    import fem.linsolve
+    import fem.solve
     from fem.errors import FemError
 
     scene = scene_from_dict(block(shape=(2, 3, 6)))
     sound = GripperMechanics(scene, np.ones(scene.grid.shape, dtype=int))
-    real = fem.linsolve.make_solver
+    real = fem.solve.make_solver
     calls = {"n": 0}
 
     def make_solver(*args, **kwargs):
@@ -301,7 +301,7 @@ def test_a_zero_pivot_gets_a_weak_foundation_instead_of_stopping_the_plan(monkey
         solver.prepare = failing_once
         return solver
 
-    monkeypatch.setattr(fem.linsolve, "make_solver", make_solver)  # imported by GripperMechanics at build time
+    monkeypatch.setattr(fem.solve, "make_solver", make_solver)  # imported by GripperMechanics at build time
     patched = GripperMechanics(scene, np.ones(scene.grid.shape, dtype=int))
     assert patched.foundation and not sound.foundation
     # on a sound structure the foundation changes nothing visible

@@ -10,7 +10,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from fem.geometry.voxels import material_occupancy
+from fem.cad.voxels import material_occupancy
 from surrogate.archive import read_design
 from surrogate.dataset import build_dataset, query_dataset
 from surrogate.errors import SurrogateError

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import surrogate.parallel as parallel
-from fem.geometry.grasp_objects import approach_height, make_object, pose_transform
+from fem.grasp.objects import approach_height, make_object, pose_transform
 from surrogate.contact import (
     CLEARANCE_MM,
     COIN_THICKNESS_MM,

@@ -1,0 +1,1 @@
+"""The grasp mechanics shared by the lab and the surrogate: the test objects and their placement."""

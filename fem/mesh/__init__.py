@@ -1,0 +1,1 @@
+"""The structured grid and its named selectors: element and node numbering, faces, edges, boxes."""

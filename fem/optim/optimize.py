@@ -1,0 +1,529 @@
+"""The topology-optimisation loop: analysis, cost, volume constraints, MMA.
+
+``optimize(scene, x0, settings)`` iterates
+
+1. the analysis of :mod:`fem.analysis` (Darcy solve, elastic solve, adjoints);
+2. the cost of :mod:`fem.physics.costs` and its gradient, scaled by
+   ``1 / max(sum |term_0|, |cost_k|)`` (the initial size of its terms, or the
+   current cost once it has grown past it: a cost such as ``-delta / SE`` can
+   grow by orders of magnitude, and unscaled it would drown the volume
+   constraints in MMA's subproblem);
+3. one volume constraint per material variable, ``mean(r_k) / limit_k - 1 <= 0``;
+4. one MMA step (:mod:`fem.optim.mma`) inside the move limit,
+
+until it converges (status ``converged``): the largest design change falls
+below ``change_tol``, or the cost has settled, every cost of the last
+``cost_window`` iterations within ``cost_tol`` (relative) of the last one, with
+the volume constraints met; or until a stopping rule fires:
+
+* ``max_iter``: the iteration cap;
+* ``stalled``: the best cost improved by less than ``stall_rel`` (relative)
+  over the last ``stall_window`` iterations;
+* ``diverged``: the cost rose for ``diverge_window`` iterations in a row
+  and stands above the initial cost;
+* ``failed``: a value or gradient is not finite, or a linear solve missed
+  its tolerance (the reason says which), or the result is no better than
+  its start (the paper's "failed to converge and returned the initial
+  topology").
+
+With ``out_dir`` the loop writes a checkpoint every ``checkpoint_every``
+iterations (atomically); calling ``optimize`` again on the same folder with
+the same scene and settings resumes from it and ends with the same design as
+an uninterrupted run (for the own MMA: NLopt drives its own loop and restarts).
+A run that stopped at its iteration cap continues when called again with a
+larger ``max_iter`` (``gripforge optimize ... --max-iter N`` on the same
+folder), to the design an uninterrupted run with that cap ends with.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from fem.analysis import Evaluation, Model
+from fem.errors import FemError
+from fem.optim.mma import MMA
+from fem.output.io import atomic_save_npz, read_npz
+from fem.output.progress import Progress
+from fem.physics.costs import COSTS, DEFAULT_PENALTY_WEIGHT, CostFunction
+from fem.scene import Scene
+
+OPTIMIZERS = ("mma", "nlopt_mma", "nlopt_ccsaq")
+
+#: The end of the message about a checkpoint that cannot be read.
+CORRUPT_CHECKPOINT_FIX = ("the run cannot be resumed from it: start it over with --overwrite (or delete the "
+                          "checkpoint), or give a new --out")
+STATUSES = ("converged", "max_iter", "stalled", "diverged", "failed")
+
+
+def default_cost(scene: Scene) -> str:
+    """The cost a scene gets when none is given: what its model can evaluate.
+
+    ``'lin'`` (the paper's linear energy-loss penalty) for a scene with an ``[output]`` edge and a
+    ``[darcy]`` model, ``'unpen'`` (``-delta / SE^(1/n)``) with an output but no Darcy model,
+    ``'compliance'`` (minimum strain energy) without an output edge.
+    """
+    if scene.output is None:
+        return "compliance"
+    return "lin" if scene.darcy is not None else "unpen"
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Optimiser settings (every field can be given in a settings TOML's ``[optimize]`` table).
+
+    Parameters
+    ----------
+    cost : {'compliance', 'unpen', 'lin', 'exp'}
+    n : float
+        Strain-energy exponent of the cost (> 0, any real).
+    A, B, E_id : float or None
+        Penalty parameters; None resolves them automatically (:mod:`fem.physics.costs`).
+    penalty_weight : float
+        Weight of the automatic penalty against ``|phi_unpen|`` at the start (:mod:`fem.physics.costs`).
+    optimizer : {'mma', 'nlopt_mma', 'nlopt_ccsaq'}
+    max_iter : int
+    move : float
+        MMA move limit as a fraction of the variable range, in (0, 1].
+    change_tol : float
+        Converged when ``max |x_{k+1} - x_k| < change_tol``.
+    cost_tol, cost_window : float, int
+        Converged when the last ``cost_window`` costs all lie within
+        ``cost_tol * |cost|`` of the last one (and the volumes are met).
+    checkpoint_every : int
+        Iterations between checkpoints in the run folder.
+    stall_window, stall_rel : int, float
+        Stalled when the best cost improved by less than ``stall_rel * |best|``
+        over the last ``stall_window`` iterations.
+    diverge_window : int
+        Diverged when the cost rose this many iterations in a row above the initial cost.
+    inner_maxeval, dual_ftol_rel : int, float
+        NLopt's inner-iteration cap and dual tolerance (NLopt methods only).
+    seed : int
+        Recorded with the run (the loop itself draws no random numbers).
+    """
+
+    cost: str = "lin"
+    n: float = 1.0
+    A: float | None = None
+    B: float | None = None
+    E_id: float | None = None
+    penalty_weight: float = DEFAULT_PENALTY_WEIGHT
+    optimizer: str = "mma"
+    max_iter: int = 200
+    move: float = 0.1
+    change_tol: float = 0.01
+    cost_tol: float = 1e-3
+    cost_window: int = 10
+    checkpoint_every: int = 10
+    stall_window: int = 40
+    stall_rel: float = 1e-4
+    diverge_window: int = 15
+    inner_maxeval: int = 10
+    dual_ftol_rel: float = 1e-6
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.cost not in COSTS:
+            raise FemError(f"optimize.cost must be one of {COSTS}, got {self.cost!r}")
+        if not (isinstance(self.n, (int, float)) and np.isfinite(self.n) and self.n > 0):
+            raise FemError(f"optimize.n must be a positive real number (paper: 1, 2, 4), got {self.n!r}")
+        CostFunction(self.cost, self.n, self.A, self.B, self.E_id,
+                     penalty_weight=self.penalty_weight)  # validates n, A, B, E_id and the weight
+        if self.optimizer not in OPTIMIZERS:
+            raise FemError(f"optimize.optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if isinstance(self.move, bool) or not (isinstance(self.move, (int, float)) and 0 < self.move <= 1):
+            raise FemError(f"optimize.move must lie in (0, 1] (a fraction of the variable range), got {self.move}")
+        for name in ("max_iter", "checkpoint_every", "stall_window", "diverge_window", "inner_maxeval", "cost_window"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+                raise FemError(f"optimize.{name} must be a positive integer, got {value!r}")
+        for name in ("change_tol", "cost_tol", "stall_rel", "dual_ftol_rel"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise FemError(f"optimize.{name} must be a positive finite number, got {value!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
+            raise FemError(f"optimize.seed must be an integer, got {self.seed!r}")
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "optimize") -> Settings:
+        """Strictly build settings from a table; unknown keys are an error."""
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise FemError(f"unknown key(s) {unknown} in [{where}]; valid keys are {sorted(known)}")
+        values = dict(data)
+        for name in ("n", "move", "change_tol", "cost_tol", "stall_rel", "dual_ftol_rel", "A", "B", "E_id",
+                     "penalty_weight"):
+            if isinstance(values.get(name), int) and not isinstance(values.get(name), bool):
+                values[name] = float(values[name])
+        return cls(**values)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Design:
+    """The outcome of :func:`optimize`.
+
+    Attributes
+    ----------
+    x : array, shape (m, nel)
+        Design variables.
+    evaluation : Evaluation
+        The analysis of ``x``.
+    status, reason : str
+        One of :data:`STATUSES`, and why.
+    iterations : int
+        MMA iterations done.
+    seconds : float
+        Wall time, including earlier sessions of a resumed run.
+    cost : CostFunction
+        The cost with its resolved parameters.
+    cost_value, initial_cost : float
+        Final and initial cost.
+    history : list of dict
+        One row per iteration (cost, SE, D, EL, change, volume fractions, seconds).
+    already_finished : bool
+        True when ``out_dir`` held a finished run's checkpoint, so no iteration was done.
+    """
+
+    x: np.ndarray
+    evaluation: Evaluation
+    status: str
+    reason: str
+    iterations: int
+    seconds: float
+    cost: CostFunction
+    cost_value: float
+    initial_cost: float
+    history: list[dict] = field(default_factory=list)
+    already_finished: bool = False
+
+
+def run_fingerprint(scene: Scene, settings: Settings, x0: np.ndarray) -> str:
+    """What a checkpoint must match to be resumed: scene, settings and start, but not the iteration cap.
+
+    ``max_iter`` only decides when the loop stops, so a run that reached its cap continues with a
+    larger one (:meth:`_Loop.load`) to the design an uninterrupted run with that cap ends with.
+    """
+    fields = {k: v for k, v in settings.as_dict().items() if k != "max_iter"}
+    blob = json.dumps({"scene": scene.raw, "settings": fields}, sort_keys=True, default=str)
+    h = hashlib.sha256(blob.encode())
+    h.update(np.ascontiguousarray(x0).tobytes())
+    return h.hexdigest()[:16]
+
+
+class _AnalysisFailedError(Exception):
+    """An analysis inside the loop missed its tolerance (reported as status 'failed', not raised)."""
+
+    def __init__(self, evaluation: Evaluation, reason: str) -> None:
+        super().__init__(reason)
+        self.evaluation = evaluation
+        self.reason = reason
+
+
+class _Loop:
+    """State of one optimisation, checkpointable."""
+
+    def __init__(self, scene: Scene, x0: np.ndarray, settings: Settings, model: Model) -> None:
+        self.scene, self.settings, self.model = scene, settings, model
+        self.x0 = x0
+        self.m, self.nel = x0.shape
+        self.limits = scene.limits
+        closing = scene.output.closing_sign if scene.output is not None else 1.0
+        self.cost = CostFunction(settings.cost, settings.n, settings.A, settings.B, settings.E_id, closing,
+                                 settings.penalty_weight)
+        # raa0: the curvature floor relative to a cost scaled to O(1) (TOPress scales to 1000 with raa0 = 1e-5)
+        self.mma = MMA(x0.size, self.m, 0.0, 1.0, move=settings.move, raa0=1e-8)
+        self.x = x0.copy()
+        self.iteration = 0
+        self.history: list[dict] = []
+        self.scale = 1.0
+        self.initial_cost = np.nan
+        self.seconds_before = 0.0
+        self.finished: tuple[str, str] | None = None
+
+    # --- checkpoints --------------------------------------------------------------
+    def save(self, path: Path, fingerprint: str, seconds: float, finished: tuple[str, str] | None = None) -> None:
+        state = {f"mma_{k}": np.asarray(v) for k, v in self.mma.state_dict().items()}
+        atomic_save_npz(
+            path, x=self.x, iteration=np.array(self.iteration), scale=np.array(self.scale),
+            finished=np.array(json.dumps(finished)),
+            initial_cost=np.array(self.initial_cost), seconds=np.array(seconds),
+            history=np.array(json.dumps(self.history)), cost=np.array(json.dumps(self.cost.parameters())),
+            fingerprint=np.array(fingerprint), **state,
+        )
+
+    def load(self, path: Path, fingerprint: str) -> bool:
+        """Resume from the checkpoint at ``path``; False when it belongs to another scene, settings or start.
+
+        A checkpoint that cannot be read (truncated, corrupt, missing entries) is a :class:`FemError`
+        saying so and how to start over: resuming from it is impossible, and silently starting over
+        would hide that the run folder is damaged.
+        """
+        def corrupt(problem: str) -> FemError:
+            return FemError(f"checkpoint {path}: {problem}; {CORRUPT_CHECKPOINT_FIX}")
+
+        data = read_npz(path, "checkpoint", fix=CORRUPT_CHECKPOINT_FIX)
+        try:
+            if str(data["fingerprint"]) != fingerprint:
+                return False
+            state = {k[4:]: data[k] for k in data if k.startswith("mma_")}
+            x = np.array(data["x"], dtype=float)
+            if x.shape != self.x0.shape or not np.all(np.isfinite(x)):
+                raise ValueError(f"design of shape {x.shape}, the scene needs {self.x0.shape}")
+            iteration = int(data["iteration"])
+            scale = float(data["scale"])
+            initial_cost = float(data["initial_cost"])
+            seconds = float(data["seconds"])
+            history = json.loads(str(data["history"]))
+            cost = CostFunction(**json.loads(str(data["cost"])))
+            finished = json.loads(str(data["finished"]))
+            self.mma.load_state_dict(state)
+        except (KeyError, ValueError, TypeError) as exc:
+            raise corrupt(f"corrupt entries ({type(exc).__name__}: {exc})") from None
+        self.x, self.iteration, self.scale, self.initial_cost = x, iteration, scale, initial_cost
+        self.seconds_before, self.history, self.cost = seconds, history, cost
+        self.finished = tuple(finished) if finished else None
+        if self.finished and self.finished[0] == "max_iter" and self.iteration < self.settings.max_iter:
+            self.finished = None  # stopped by a smaller cap: continue to the new one
+        return True
+
+    # --- one evaluation -----------------------------------------------------------
+    def evaluate(self, x: np.ndarray) -> tuple[Evaluation, float, np.ndarray]:
+        ev = self.model.evaluate(x, gradients=self.cost.gradients)
+        value, grad = self.cost.value_and_gradient(ev)
+        return ev, value, grad
+
+    def constraints(self, ev: Evaluation) -> tuple[np.ndarray, np.ndarray]:
+        fval = ev.volume_fractions / self.limits - 1.0
+        dfdx = np.zeros((self.m, self.m * self.nel))
+        gv = ev.gradients["volume"]
+        for k in range(self.m):
+            dfdx[k, k * self.nel:(k + 1) * self.nel] = gv[k] / self.limits[k]
+        return fval, dfdx
+
+
+def _start_cost(loop: _Loop) -> None:
+    """Resolve automatic cost parameters at the start design and fix the objective scale."""
+    model, cost = loop.model, loop.cost
+    if cost.needs_output and loop.scene.output is None:
+        raise FemError(f"cost {cost.kind!r} needs an [output] edge in the scene; use cost = 'compliance'")
+    if cost.needs_energy_loss and loop.scene.darcy is None:
+        raise FemError(f"cost {cost.kind!r} penalises energy loss, which needs a [darcy] model in the scene")
+    ev0 = model.evaluate(loop.x0, gradients=())
+    if not ev0.converged:
+        raise _AnalysisFailedError(ev0, f"the analysis of the initial design failed: {ev0.reason}")
+    sealed = model.energy_loss(np.ones_like(loop.x0)) if cost.needs_energy_loss and cost.E_id is None else None
+    # the automatic penalty is scaled at the scene's uniform design, so every start on a scene gets the same A, B
+    reference = model.evaluate(loop.scene.uniform_design(), gradients=()) if cost.needs_energy_loss else None
+    if reference is not None and not reference.converged:
+        raise _AnalysisFailedError(reference,
+                                   f"the analysis of the uniform reference design failed: {reference.reason}")
+    loop.cost = cost.resolve(ev0, sealed, reference)
+    loop.initial_cost = float(loop.cost.value_and_gradient(_with_zero_gradients(ev0, loop.cost))[0])
+    magnitude = loop.cost.magnitude(ev0)
+    if not (np.isfinite(magnitude) and magnitude > 0):
+        raise FemError(f"the initial design gives a cost of no size ({magnitude!r}); is the scene loaded?")
+    loop.scale = 1.0 / magnitude
+
+
+def _with_zero_gradients(ev: Evaluation, cost: CostFunction) -> Evaluation:
+    zeros = {name: np.zeros_like(ev.r) for name in ("strain_energy", "output_displacement", "energy_loss", "volume")}
+    return replace(ev, gradients=zeros)
+
+
+def optimize(
+    scene: Scene,
+    x0: np.ndarray,
+    settings: Settings | None = None,
+    out_dir: str | Path | None = None,
+    progress: bool | Progress = True,
+    model: Model | None = None,
+) -> Design:
+    """Optimise a design from ``x0`` (shape ``(m, nel)`` or ``(m, *grid.shape)``).
+
+    Bad settings or a bad initial design fail with :class:`FemError` before any solve.
+    With ``out_dir`` (created if missing), checkpoints go to ``out_dir/checkpoint.npz``
+    and a matching checkpoint there is resumed; a finished run is not iterated again.
+    """
+    settings = settings or Settings()
+    model = model or Model(scene)
+    x0 = model.check_design(x0, "initial design")
+    loop = _Loop(scene, x0, settings, model)
+    if settings.optimizer != "mma":
+        return _optimize_nlopt(loop, progress)
+    fingerprint = run_fingerprint(scene, settings, x0)
+    ckpt = None
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        ckpt = Path(out_dir) / "checkpoint.npz"
+    resumed = ckpt is not None and ckpt.is_file() and loop.load(ckpt, fingerprint)
+    already_finished = resumed and loop.finished is not None
+    t_start = time.perf_counter()
+    if not resumed:
+        try:
+            _start_cost(loop)
+        except _AnalysisFailedError as exc:
+            return Design(x=x0, evaluation=exc.evaluation, status="failed", reason=exc.reason, iterations=0,
+                          seconds=time.perf_counter() - t_start, cost=loop.cost, cost_value=float("nan"),
+                          initial_cost=float("nan"))
+    status, reason = loop.finished or ("max_iter", f"reached the iteration cap of {settings.max_iter}")
+    bar = progress if isinstance(progress, Progress) else Progress(settings.max_iter, enabled=bool(progress))
+    try:
+        if loop.finished is None:
+            status, reason = _iterate(loop, settings, bar, ckpt, fingerprint, t_start)
+            if ckpt is not None:
+                loop.save(ckpt, fingerprint, loop.seconds_before + time.perf_counter() - t_start, (status, reason))
+        try:
+            ev_final, final_cost, _ = loop.evaluate(loop.x)
+        except FemError as exc:  # the cost itself failed (an overflowing penalty): report, do not raise
+            ev_final, final_cost = loop.model.evaluate(loop.x, gradients=()), float("nan")
+            status, reason = "failed", (reason if status == "failed" else f"final cost: {exc}")
+        if not already_finished:
+            # the iteration lines show the design each step started from; this is the design the steps ended with
+            bar.final(loop.iteration, cost=final_cost, SE=ev_final.strain_energy_mJ,
+                      D=ev_final.output_displacement_mm, EL=ev_final.energy_loss)
+    finally:
+        if not isinstance(progress, Progress):
+            bar.close()
+    if status != "failed" and not final_cost < loop.initial_cost:
+        status, reason = "failed", (f"no better than its start: cost {final_cost:.6g} vs initial "
+                                    f"{loop.initial_cost:.6g} ({reason})")
+    if status != "failed" and not ev_final.converged:
+        status, reason = "failed", f"final analysis: {ev_final.reason}"
+    return Design(
+        x=loop.x, evaluation=ev_final, status=status, reason=reason, iterations=loop.iteration,
+        seconds=loop.seconds_before + time.perf_counter() - t_start, cost=loop.cost, cost_value=final_cost,
+        initial_cost=loop.initial_cost, history=loop.history, already_finished=already_finished,
+    )
+
+
+def _iterate(loop: _Loop, settings: Settings, bar: Progress, ckpt: Path | None, fingerprint: str,
+             t_start: float) -> tuple[str, str]:
+    """The MMA iterations; returns the status and reason they end with."""
+    while loop.iteration < settings.max_iter:
+        t_it = time.perf_counter()
+        try:
+            ev, value, grad = loop.evaluate(loop.x)
+        except FemError as exc:  # e.g. an exponential penalty that overflows
+            return "failed", f"iteration {loop.iteration}: {exc}"
+        if not ev.converged:
+            return "failed", f"iteration {loop.iteration}: {ev.reason}"
+        if not (np.isfinite(value) and np.all(np.isfinite(grad))):
+            return "failed", f"iteration {loop.iteration}: the cost or its gradient is not finite"
+        fval, dfdx = loop.constraints(ev)
+        scale = min(loop.scale, 1.0 / max(abs(value), 1e-300))  # keeps the cost O(1) against the volume
+        x_new = loop.mma.step(loop.x.ravel(), value * scale, grad.ravel() * scale, fval, dfdx)
+        x_new = x_new.reshape(loop.x.shape)
+        change = float(np.abs(x_new - loop.x).max())
+        row = {"iteration": loop.iteration, "cost": value, "SE": ev.strain_energy_mJ,
+               "D": ev.output_displacement_mm, "EL": ev.energy_loss, "change": change,
+               **{f"vol{k + 1}": float(v) for k, v in enumerate(ev.volume_fractions)},
+               "max_constraint": float(fval.max()), "seconds": time.perf_counter() - t_it}
+        loop.history.append(row)
+        loop.x = x_new
+        loop.iteration += 1
+        bar.update(loop.iteration, cost=value, SE=ev.strain_energy_mJ, D=ev.output_displacement_mm,
+                   EL=ev.energy_loss, change=change)
+        stop = _stopping_rule(loop.history, settings, loop.initial_cost, 1.0 / loop.scale)
+        if ckpt is not None and loop.iteration % settings.checkpoint_every == 0:
+            loop.save(ckpt, fingerprint, loop.seconds_before + time.perf_counter() - t_start, stop)
+        if stop is not None:
+            return stop
+    return "max_iter", f"reached the iteration cap of {settings.max_iter}"
+
+
+def _stopping_rule(history: list[dict], s: Settings, initial_cost: float, magnitude: float
+                   ) -> tuple[str, str] | None:
+    """The first rule that fires after the last iteration, or None (``magnitude``: the cost's initial size)."""
+    last = history[-1]
+    if last["change"] < s.change_tol and last["max_constraint"] <= 1e-3:
+        return "converged", f"design change {last['change']:.2e} below {s.change_tol:g}"
+    costs = np.array([h["cost"] for h in history])
+    if len(costs) >= s.cost_window and last["max_constraint"] <= 1e-3:
+        window = costs[-s.cost_window:]
+        spread = np.abs(window - window[-1]).max()
+        if spread <= s.cost_tol * abs(window[-1]):
+            return "converged", (f"the cost settled: the last {s.cost_window} costs lie within "
+                                 f"{spread / abs(window[-1]):.1e} of the last (design change {last['change']:.2e})")
+    if len(costs) > s.diverge_window:
+        tail = costs[-(s.diverge_window + 1):]
+        if np.all(np.diff(tail) > 0) and tail[-1] > initial_cost:
+            return "diverged", f"the cost rose for {s.diverge_window} iterations and exceeds its initial value"
+    if len(costs) > s.stall_window:
+        best_before = costs[: -s.stall_window].min()
+        best_now = costs.min()
+        if best_before - best_now < s.stall_rel * max(abs(best_before), magnitude):
+            return "stalled", (f"the best cost improved by less than {s.stall_rel:g} (relative) "
+                               f"in {s.stall_window} iterations")
+    return None
+
+
+def _optimize_nlopt(loop: _Loop, progress: bool | Progress) -> Design:
+    """NLopt's CCSA variants drive their own loop (no checkpoints).
+
+    NLopt's stopping rule is its own: an absolute step below ``1e-2 * change_tol``
+    or a relative cost change below 1e-6 (its first, cautious steps are small, so
+    ``change_tol`` itself would stop it at once).
+    """
+    from fem.optim.optimizers import minimize
+
+    s = loop.settings
+    t0 = time.perf_counter()
+    try:
+        _start_cost(loop)
+    except _AnalysisFailedError as exc:
+        return Design(x=loop.x0, evaluation=exc.evaluation, status="failed", reason=exc.reason, iterations=0,
+                      seconds=time.perf_counter() - t0, cost=loop.cost, cost_value=float("nan"),
+                      initial_cost=float("nan"))
+    shape = loop.x.shape
+    clock = {"t": t0}
+
+    def evaluate(xf: np.ndarray):
+        ev, value, grad = loop.evaluate(xf.reshape(shape))
+        if not ev.converged:
+            raise _AnalysisFailedError(ev, f"analysis failed: {ev.reason}")
+        fval, dfdx = loop.constraints(ev)
+        t = time.perf_counter()
+        loop.history.append({"iteration": len(loop.history), "cost": value, "SE": ev.strain_energy_mJ,
+                             "D": ev.output_displacement_mm, "EL": ev.energy_loss, "change": np.nan,
+                             **{f"vol{k + 1}": float(v) for k, v in enumerate(ev.volume_fractions)},
+                             "max_constraint": float(fval.max()), "seconds": t - clock["t"]})
+        clock["t"] = t
+        bar.update(len(loop.history), cost=value, SE=ev.strain_energy_mJ, D=ev.output_displacement_mm,
+                   EL=ev.energy_loss)
+        return value * loop.scale, grad.ravel() * loop.scale, fval, dfdx
+
+    bar = progress if isinstance(progress, Progress) else Progress(None, enabled=bool(progress))
+    try:
+        try:
+            res = minimize(evaluate, loop.x0.ravel(), 0.0, 1.0, method=s.optimizer, max_iter=s.max_iter,
+                           options={"xtol": 1e-2 * s.change_tol, "ftol_rel": 1e-6,
+                                    "inner_maxeval": s.inner_maxeval, "dual_ftol_rel": s.dual_ftol_rel})
+        except _AnalysisFailedError as exc:
+            return Design(x=loop.x0, evaluation=exc.evaluation, status="failed", reason=exc.reason,
+                          iterations=len(loop.history), seconds=time.perf_counter() - t0, cost=loop.cost,
+                          cost_value=float("nan"), initial_cost=loop.initial_cost, history=loop.history)
+        x = res.x.reshape(shape)
+        ev, value, _ = loop.evaluate(x)
+        bar.final(res.iterations, cost=value, SE=ev.strain_energy_mJ, D=ev.output_displacement_mm,
+                  EL=ev.energy_loss)
+    finally:
+        if not isinstance(progress, Progress):
+            bar.close()
+    status = {"converged": "converged", "max_iter": "max_iter"}.get(res.status, "failed")
+    reason = res.reason
+    if status != "failed" and not value < loop.initial_cost:
+        status, reason = "failed", f"no better than its start: cost {value:.6g} vs {loop.initial_cost:.6g}"
+    return Design(x=x, evaluation=ev, status=status, reason=reason, iterations=res.iterations,
+                  seconds=time.perf_counter() - t0, cost=loop.cost, cost_value=value,
+                  initial_cost=loop.initial_cost, history=loop.history)

@@ -1,0 +1,47 @@
+"""Linear-solver backends, chosen by option in pyamg's ``('name', {kwargs})`` style.
+
+Backends
+--------
+``'direct'``
+    Sparse factorisation (MKL PARDISO Cholesky, or SciPy SuperLU where MKL is
+    absent). Options: ``backend`` ('auto' | 'pardiso' | 'superlu'), ``tol``
+    (normwise backward error check, default 1e-10), ``precision`` ('auto' (default), 'double', 'single'
+    : a float32 factor refined by CG in float64), ``refine_tol`` (1e-8),
+    ``max_refine`` (6), ``polish`` (3: refinement steps while the backward error is above ``tol``),
+    ``retry_single`` (10: matrices in double after which 'auto' tries the float32 factor again).
+``'amg'``
+    pyamg smoothed-aggregation preconditioned CG with the rigid-body modes as
+    near-nullspace. Options: ``tol`` (1e-8), ``maxiter`` (500), ``strength``
+    (('symmetric', {'theta': 0.0})), ``reuse`` ('never' | 'always' | 'auto'),
+    ``rebuild_factor`` (1.5), ``max_coarse`` (1000).
+``'auto'``
+    ``'direct'`` (the robust choice for every design the optimiser visits).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fem.errors import FemError
+from fem.solve.amg import AMGSolver, rigid_body_modes
+from fem.solve.base import LinearSolver, SolveInfo, SolverOption, check_kwargs, parse_option
+from fem.solve.direct import DirectSolver
+
+__all__ = ["AMGSolver", "DirectSolver", "LinearSolver", "SolveInfo", "SolverOption", "make_solver",
+           "rigid_body_modes"]
+
+_DIRECT_DEFAULTS = {"backend": "auto", "tol": 1e-10, "precision": "auto", "refine_tol": 1e-8, "max_refine": 6,
+                    "polish": 3, "retry_single": 10}
+_AMG_DEFAULTS = {"tol": 1e-8, "maxiter": 500, "strength": ("symmetric", {"theta": 0.0}), "reuse": "auto",
+                 "rebuild_factor": 1.5, "max_coarse": 1000}
+
+
+def make_solver(option: SolverOption, near_nullspace: np.ndarray | None = None,
+                field: str = "solver") -> LinearSolver:
+    """Build a backend from ``'name'`` or ``('name', {kwargs})``."""
+    name, kwargs = parse_option(option, field)
+    if name in ("direct", "auto"):
+        return DirectSolver(**check_kwargs(kwargs, _DIRECT_DEFAULTS, f"{field} 'direct'"))
+    if name == "amg":
+        return AMGSolver(near_nullspace=near_nullspace, **check_kwargs(kwargs, _AMG_DEFAULTS, f"{field} 'amg'"))
+    raise FemError(f"{field}: unknown solver {name!r}; choose 'direct', 'amg' or 'auto'")
