@@ -10,13 +10,13 @@ ignored. See ``experiments/scenes/*.toml`` for annotated examples.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from fem.config import ConfigTable, check_number
 from fem.errors import FemError
 from fem.mesh.grid import Grid
 from fem.mesh.selectors import Selector, parse_selector
@@ -28,9 +28,6 @@ from fem.solve import SolverOption, parse_option
 
 COMPONENTS = {2: ("x", "z"), 3: ("x", "y", "z")}
 
-#: Magnitudes no scene field may exceed (any unit of the project: mm, N, MPa): beyond it a value is a typo.
-ABSURD = 1e12
-
 #: Ranges of fields with a physical scale, ``key -> (low, high, what a sensible value is)`` (both ends allowed
 #: where the field's own check allows them).
 RANGES: dict[str, tuple[float, float, str]] = {
@@ -41,17 +38,6 @@ RANGES: dict[str, tuple[float, float, str]] = {
     "thickness_mm": (0.0, 1e6, "a thickness in mm"),
     "spring_N_per_mm": (0.0, 1e9, "a stiffness in N/mm"),
 }
-
-
-def _check_number(key: str, value: float) -> float:
-    """``value`` if finite and of a sane magnitude for ``key`` (its last dotted part picks :data:`RANGES`)."""
-    if not math.isfinite(value):
-        raise FemError(f"{key} = {value!r} is not a finite number; give a finite value")
-    field_name = key.rsplit(".", 1)[-1].split("[", 1)[0]
-    low, high, what = RANGES.get(field_name, (-ABSURD, ABSURD, "a number"))
-    if not low <= value <= high:
-        raise FemError(f"{key} = {value!r} is out of range: expected {what}, between {low:g} and {high:g}")
-    return value
 
 
 @dataclass(frozen=True)
@@ -154,63 +140,7 @@ class Scene:
 # --- strict reading helpers -------------------------------------------------------
 
 
-class _Table:
-    """A TOML table read strictly: every key must be consumed or it is an error."""
-
-    def __init__(self, data: Any, path: str) -> None:
-        if not isinstance(data, dict):
-            raise FemError(f"{path or 'scene'} must be a table, got {type(data).__name__}")
-        self.data = data
-        self.path = path
-        self.used: set[str] = set()
-
-    def key(self, name: str) -> str:
-        return f"{self.path}.{name}" if self.path else name
-
-    def get(self, name: str, kind: type | tuple, default: Any = ..., check=None, hint: str = "") -> Any:
-        self.used.add(name)
-        if name not in self.data:
-            if default is ...:
-                raise FemError(f"{self.key(name)} is missing{': ' + hint if hint else ''}")
-            return default
-        value = self.data[name]
-        kinds = kind if isinstance(kind, tuple) else (kind,)
-        if float in kinds and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
-            names = " or ".join(k.__name__ for k in kinds)
-            raise FemError(f"{self.key(name)} must be {names}, got {value!r}")
-        if isinstance(value, float):
-            _check_number(self.key(name), value)
-        if check is not None and not check(value):
-            raise FemError(f"{self.key(name)} = {value!r} is invalid{': ' + hint if hint else ''}")
-        return value
-
-    def table(self, name: str, required: bool = False) -> _Table | None:
-        self.used.add(name)
-        if name not in self.data:
-            if required:
-                raise FemError(f"{self.key(name)} is missing: add a [{self.key(name)}] table")
-            return None
-        return _Table(self.data[name], self.key(name))
-
-    def tables(self, name: str) -> list[_Table]:
-        self.used.add(name)
-        items = self.data.get(name, [])
-        if not isinstance(items, list):
-            raise FemError(f"{self.key(name)} must be an array of tables ([[{self.key(name)}]])")
-        return [_Table(item, f"{self.key(name)}[{i}]") for i, item in enumerate(items)]
-
-    def finish(self) -> None:
-        unknown = sorted(set(self.data) - self.used)
-        if unknown:
-            where = self.path or "the scene's top level"
-            raise FemError(
-                f"unknown key(s) {unknown} in {where}; valid keys are {sorted(self.used)} (check the spelling)"
-            )
-
-
-def _floats(t: _Table, name: str, n: int | None = None, default: Any = ...) -> tuple[float, ...]:
+def _floats(t: ConfigTable, name: str, n: int | None = None, default: Any = ...) -> tuple[float, ...]:
     value = t.get(name, (list, float), default)
     if isinstance(value, float):
         return (value,) * (n or 1)
@@ -218,10 +148,10 @@ def _floats(t: _Table, name: str, n: int | None = None, default: Any = ...) -> t
         raise FemError(f"{t.key(name)} must be a list of numbers, got {value!r}")
     if n is not None and len(value) != n:
         raise FemError(f"{t.key(name)} needs {n} numbers, got {len(value)}")
-    return tuple(_check_number(f"{t.key(name)}[{i}]", float(v)) for i, v in enumerate(value))
+    return tuple(check_number(f"{t.key(name)}[{i}]", float(v), ranges=RANGES) for i, v in enumerate(value))
 
 
-def _selector(t: _Table, grid: Grid, name: str = "where") -> Selector:
+def _selector(t: ConfigTable, grid: Grid, name: str = "where") -> Selector:
     sel = parse_selector(t.get(name, str), t.key(name))
     if sel.nodes(grid).size == 0:
         raise FemError(f"{t.key(name)} = {t.data[name]!r} matches no node of the grid; check the face names "
@@ -229,7 +159,7 @@ def _selector(t: _Table, grid: Grid, name: str = "where") -> Selector:
     return sel
 
 
-def _solver_option(t: _Table, name: str, default: str) -> SolverOption:
+def _solver_option(t: ConfigTable, name: str, default: str) -> SolverOption:
     value = t.get(name, (str, list), default)
     parsed = parse_option(tuple(value) if isinstance(value, list) else value, t.key(name))
     return parsed if parsed[1] else parsed[0]
@@ -245,7 +175,7 @@ def load_scene(path: str | Path) -> Scene:
 
 def scene_from_dict(data: dict) -> Scene:
     """Validate a scene given as a dictionary (the parsed TOML)."""
-    top = _Table(data, "")
+    top = ConfigTable(data, "", ranges=RANGES)
     name = top.get("name", str, "scene")
     description = top.get("description", str, "")
     dim = top.get("dimension", int, check=lambda d: d in (2, 3), hint="use 2 or 3")

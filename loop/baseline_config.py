@@ -13,6 +13,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+from fem.config import ConfigTable
 from fem.errors import FemError
 from fem.optim.optimize import Settings
 from fem.output.io import read_toml
@@ -81,25 +82,6 @@ class SetConfig:
                 "cppn": dict(self.cppn), "genome_rule": "genome_for_design(stride * d, default_rng([seed, d]), **cppn)"}
 
 
-def _get(data: dict, key: str, kind: type | tuple, where: Path, default: Any = ...) -> Any:
-    if key not in data:
-        if default is ...:
-            raise LoopError(f"{where}: '{key}' is missing")
-        return default
-    value = data[key]
-    kinds = kind if isinstance(kind, tuple) else (kind,)
-    if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
-        raise LoopError(f"{where}: '{key}' must be {getattr(kind, '__name__', kind)}, got {value!r}")
-    return value
-
-
-def _positive(data: dict, key: str, where: Path, default: Any = ...) -> int:
-    value = _get(data, key, int, where, default)
-    if value < 1:
-        raise LoopError(f"{where}: '{key}' must be a positive integer, got {value}")
-    return value
-
-
 def load_config(path: str | os.PathLike[str], level: str | None = None, init: str | None = None,
                 out: str | os.PathLike[str] | None = None) -> SetConfig:
     """Read a set config strictly (an unknown key is an error).
@@ -117,27 +99,25 @@ def load_config(path: str | os.PathLike[str], level: str | None = None, init: st
         Override of the output root (relative to the working directory).
     """
     src = Path(path)
-    data = read_toml(src, "set config")
-    unknown = sorted(set(data) - _TOP_KEYS)
-    if unknown:
-        raise LoopError(f"{src}: unknown key(s) {unknown}; valid keys are {sorted(_TOP_KEYS)}")
+    top = ConfigTable(read_toml(src, "set config"), "", LoopError, src)
+    top.check(_TOP_KEYS)
     base = src.parent
-    name = _get(data, "name", str, src)
+    name = top.get("name", str)
     if not _NAME.match(name):
         raise LoopError(f"{src}: name {name!r} must be letters, digits, '_', '-' or '.' (it names a folder)")
-    label = _get(data, "label", str, src, name)
-    _get(data, "description", str, src, "")
-    seed = _get(data, "seed", int, src)
-    designs = _positive(data, "designs", src)
-    stride = _positive(data, "stride", src, 5)
-    cfg_init = _get(data, "init", str, src, "cppn")
+    label = top.get("label", str, name)
+    top.get("description", str, "")
+    seed = top.get("seed", int)
+    designs = top.positive("designs")
+    stride = top.positive("stride", 5)
+    cfg_init = top.get("init", str, "cppn")
     init = cfg_init if init is None else init
     for where, value in (("init", cfg_init), ("--init", init)):
         if value not in INITS:
             raise LoopError(f"{src}: {where} = {value!r}; choose one of {INITS}")
     if init == "uniform" and cfg_init != "uniform":
         name, label = f"{name}-uniform", f"{label} (uniform start)"
-    levels, default_level = _levels(data, src)
+    levels, default_level = _levels(top)
     level = default_level if level is None else level
     if level not in levels:
         raise LoopError(f"{src}: level {level!r} is not among its levels {sorted(levels)}; add it to [levels]")
@@ -146,39 +126,37 @@ def load_config(path: str | os.PathLike[str], level: str | None = None, init: st
     scene_path = (base / levels[level]).resolve()
     if not scene_path.is_file():
         raise LoopError(f"{src}: the scene of level {level!r}, {scene_path}, does not exist")
-    table = dict(_get(data, "optimize", dict, src, {}))
+    table = dict(top.get("optimize", dict, {}))
     if "seed" in table:
         raise LoopError(f"{src}: put the seed at the top level (seed = ...), not in [optimize]")
     try:
         settings = Settings.from_dict(table)
     except FemError as exc:
         raise LoopError(f"{src}: {exc}") from None
-    cppn = dict(_get(data, "cppn", dict, src, {}))
-    bad = sorted(set(cppn) - _CPPN_KEYS)
-    if bad:
-        raise LoopError(f"{src}: unknown key(s) {bad} in [cppn]; valid keys are {sorted(_CPPN_KEYS)}")
-    out_root = Path(out) if out is not None else base / _get(data, "out", str, src)
+    cppn_table = top.sub("cppn")
+    cppn_table.check(_CPPN_KEYS)
+    cppn = cppn_table.data
+    out_root = Path(out) if out is not None else base / top.get("out", str)
     return SetConfig(name, label, src.resolve(), level, scene_path, replace(settings, seed=seed), seed, designs,
                      stride, init, out_root.resolve(), cppn)
 
 
-def _levels(data: dict, src: Path) -> tuple[dict[str, str], str]:
+def _levels(top: ConfigTable) -> tuple[dict[str, str], str]:
     """Levels (name -> scene path) and the default level's name."""
-    if "scene" in data and "levels" in data:
+    src = top.source
+    if "scene" in top.data and "levels" in top.data:
         raise LoopError(f"{src}: give 'scene' (one level) or a [levels] table, not both")
-    if "scene" in data:
-        level = _get(data, "level", str, src, "default")
-        return {level: _get(data, "scene", str, src)}, level
-    levels = _get(data, "levels", dict, src, None)
+    if "scene" in top.data:
+        level = top.get("level", str, "default")
+        return {level: top.get("scene", str)}, level
+    levels = top.get("levels", dict, None)
     if not levels:
         raise LoopError(f"{src}: name the scene: scene = 'scene.toml', or [levels] with one scene file per level")
     for key, value in levels.items():
         if not isinstance(value, str):
             raise LoopError(f"{src}: levels.{key} must be the path of a scene file, got {value!r}")
-    level = _get(data, "level", str, src, next(iter(levels)))
+    level = top.get("level", str, next(iter(levels)))
     return dict(levels), level
-
-
 
 
 @cache

@@ -16,12 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from fem.errors import FemError
-from loop.errors import LoopError
-from surrogate.errors import SurrogateError
+from fem.errors import FemError, GripforgeError
 
-#: The error types of the three packages: mistakes a user can make, printed in one line.
-USER_ERRORS: tuple[type[Exception], ...] = (FemError, LoopError, SurrogateError)
+#: The one base of the three packages' error types (FemError, SurrogateError, LoopError): a mistake a user can
+#: make, printed in one line.
+USER_ERRORS: tuple[type[Exception], ...] = (GripforgeError,)
 
 
 def load_design_file(path: str | Path, n_materials: int, option: str = "--design") -> np.ndarray:

@@ -97,3 +97,8 @@ def test_layers_import_only_downwards() -> None:
 def test_the_cycle_finder_finds_a_cycle() -> None:
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     assert cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_one_module_reads_toml() -> None:
+    readers = sorted(m for m, p in _modules().items() if "import tomllib" in p.read_text(encoding="utf-8"))
+    assert readers == ["fem.output.io"]

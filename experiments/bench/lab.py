@@ -20,7 +20,6 @@ import resource
 import sys
 import tempfile
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 
 def main() -> None:
+    from fem.output.io import read_toml
     from fem.scene import scene_from_dict
     from loop.lab.archive import DesignArchive
     from loop.lab.plan import build_plan
@@ -41,7 +41,7 @@ def main() -> None:
     parser.add_argument("--scene", default=str(ROOT / "experiments" / "scenes" / "gripper.toml"))
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    scene_dict = tomllib.loads(Path(args.scene).read_text())
+    scene_dict = read_toml(args.scene, "scene file")
     scene = scene_from_dict(scene_dict)
     with tempfile.TemporaryDirectory() as tmp:
         mm = pinch_gripper(scene.grid)

@@ -91,6 +91,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from fem.config import ConfigTable
 from loop.campaign.secrets import check_url, redact
 from loop.campaign.space import SearchSpace
 from loop.defaults import RUNS_ROOT
@@ -125,58 +126,6 @@ _SAMPLER_OPTIONS = {
 
 
 # --- small typed readers ---------------------------------------------------------------
-class _Table:
-    """A TOML table read strictly: every key must be taken, messages name ``where.key``."""
-
-    def __init__(self, data: Any, where: str, src: Path) -> None:
-        if not isinstance(data, Mapping):
-            raise LoopError(f"{src}: [{where}] must be a table, got {type(data).__name__}")
-        self.data, self.where, self.src = dict(data), where, src
-
-    def key(self, name: str) -> str:
-        return f"{self.where}.{name}" if self.where else name
-
-    def fail(self, name: str, message: str) -> LoopError:
-        return LoopError(f"{self.src}: {self.key(name)} {message}")
-
-    def check(self, allowed: set[str]) -> None:
-        unknown = sorted(set(self.data) - allowed)
-        if unknown:
-            where = f"[{self.where}]" if self.where else "the top level"
-            raise LoopError(f"{self.src}: unknown key(s) {unknown} at {where}; valid keys are {sorted(allowed)}")
-
-    def get(self, name: str, kind: type | tuple, default: Any = ...) -> Any:
-        if name not in self.data:
-            if default is ...:
-                raise LoopError(f"{self.src}: {self.key(name)} is missing")
-            return default
-        value = self.data[name]
-        kinds = kind if isinstance(kind, tuple) else (kind,)
-        if float in kinds and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
-            names = " or ".join(k.__name__ for k in kinds)
-            raise self.fail(name, f"must be {names}, got {value!r}")
-        if isinstance(value, float) and not math.isfinite(value):
-            raise self.fail(name, f"must be finite, got {value!r}")
-        return value
-
-    def positive(self, name: str, default: Any = ...) -> int:
-        value = self.get(name, int, default)
-        if value < 1:
-            raise self.fail(name, f"must be a positive integer, got {value}")
-        return value
-
-    def choice(self, name: str, choices: tuple[str, ...], default: Any = ...) -> str:
-        value = self.get(name, str, default)
-        if value not in choices:
-            raise self.fail(name, f"= {value!r}; choose one of {list(choices)}")
-        return value
-
-    def sub(self, name: str) -> _Table:
-        return _Table(self.data.get(name, {}), self.key(name), self.src)
-
-
 # --- the parts -----------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Fidelity:
@@ -373,7 +322,7 @@ def _settings(table: dict, where: str, src: Path) -> Any:
         raise LoopError(f"{src}: {exc}") from None
 
 
-def _fidelities(top: _Table, base: Path, seed: int) -> tuple[Fidelity, Fidelity]:
+def _fidelities(top: ConfigTable, base: Path, seed: int) -> tuple[Fidelity, Fidelity]:
     from fem.optim.optimize import Settings
 
     cost = top.sub("cost")
@@ -387,7 +336,7 @@ def _fidelities(top: _Table, base: Path, seed: int) -> tuple[Fidelity, Fidelity]
     fid = top.sub("fidelity")
     fid.check({"screening", "full"})
     if "screening" not in fid.data:
-        raise LoopError(f"{top.src}: fidelity.screening is missing; give [fidelity.screening] scene = 'scene.toml'")
+        raise LoopError(f"{top.source}: fidelity.screening is missing; give [fidelity.screening] scene = 'scene.toml'")
     levels = {}
     for name in ("screening", "full"):
         if name not in fid.data:
@@ -402,7 +351,7 @@ def _fidelities(top: _Table, base: Path, seed: int) -> tuple[Fidelity, Fidelity]
                   "seed": seed}
         if lv is not None and "max_iter" not in values:
             values["max_iter"] = lv.max_iter
-        settings = _settings(values, f"fidelity.{name}", top.src)
+        settings = _settings(values, f"fidelity.{name}", top.source)
         if pressure == "fixed" and settings.cost in ("lin", "exp"):
             raise t.fail("pressure", f"= 'fixed' has no Darcy model, so cost {settings.cost!r} (an energy-loss "
                          "penalty) is undefined; use [cost] kind = 'unpen' or 'compliance', or pressure = 'darcy'")
@@ -412,7 +361,7 @@ def _fidelities(top: _Table, base: Path, seed: int) -> tuple[Fidelity, Fidelity]
     return screening, full
 
 
-def _level(t: _Table, name: str, scene: Path) -> tuple[Any, str | None]:
+def _level(t: ConfigTable, name: str, scene: Path) -> tuple[Any, str | None]:
     """The named fidelity level of ``[fidelity.<name>]`` (None when it names none) and its pressure model.
 
     The level is built from ``scene`` as its 3D base, here once, so that a wrong base or level fails
@@ -439,7 +388,7 @@ def _level(t: _Table, name: str, scene: Path) -> tuple[Any, str | None]:
     return lv, pressure
 
 
-def _sampler(top: _Table, open_loop: bool, n_objectives: int) -> SamplerConfig:
+def _sampler(top: ConfigTable, open_loop: bool, n_objectives: int) -> SamplerConfig:
     t = top.sub("sampler")
     default = "random" if open_loop else "tpe"
     kind = t.choice("kind", SAMPLERS, default)
@@ -455,7 +404,7 @@ def _sampler(top: _Table, open_loop: bool, n_objectives: int) -> SamplerConfig:
     return SamplerConfig(kind, options)
 
 
-def _acquisition(top: _Table, lab_objects: tuple[str, ...], durability: int | None) -> AcquisitionConfig:
+def _acquisition(top: ConfigTable, lab_objects: tuple[str, ...], durability: int | None) -> AcquisitionConfig:
     t = top.sub("acquisition")
     t.check({"kind", "kappa", "xi", "prior", "objectives"})
     kind = t.choice("kind", ACQUISITIONS, "ucb")
@@ -467,7 +416,7 @@ def _acquisition(top: _Table, lab_objects: tuple[str, ...], durability: int | No
     raw = t.get("objectives", list, [lab_objects[0]])
     if not raw:
         raise t.fail("objectives", "is empty; name at least one, e.g. ['sphere']")
-    objectives = tuple(Objective.parse(o, f"{t.src}: {t.key('objectives')}") for o in raw)
+    objectives = tuple(Objective.parse(o, f"{t.source}: {t.key('objectives')}") for o in raw)
     for o in objectives:
         if o.object not in lab_objects:
             raise t.fail("objectives", f"name {o.object!r}, which lab.objects {list(lab_objects)} does not test")
@@ -478,7 +427,7 @@ def _acquisition(top: _Table, lab_objects: tuple[str, ...], durability: int | No
     return AcquisitionConfig(kind, kappa, xi, prior, objectives)
 
 
-def _surrogate(top: _Table, open_loop: bool) -> SurrogateConfig:
+def _surrogate(top: ConfigTable, open_loop: bool) -> SurrogateConfig:
     from surrogate.base import MODEL_KINDS
     from surrogate.registry import METRICS
 
@@ -499,7 +448,7 @@ def _surrogate(top: _Table, open_loop: bool) -> SurrogateConfig:
                            response=t.get("response", bool, False))
 
 
-def _lab(top: _Table, base: Path) -> LabConfig:
+def _lab(top: ConfigTable, base: Path) -> LabConfig:
     from loop.lab.plan import select_poses
     from loop.lab.schema import LIMITS, OBJECTS
     from loop.lab.virtual_config import load_config as load_virtual
@@ -532,7 +481,7 @@ def _lab(top: _Table, base: Path) -> LabConfig:
         try:
             virtual = load_virtual(path, **inline)
         except (LoopError, TypeError) as exc:
-            raise LoopError(f"{t.src}: lab.virtual / lab.config: {exc}") from None
+            raise LoopError(f"{t.source}: lab.virtual / lab.config: {exc}") from None
     elif config_path or inline:
         raise t.fail("backend", "= 'rig' takes no virtual-lab parameters (lab.config, [lab.virtual])")
     poll = t.get("poll_s", float, 10.0)
@@ -544,7 +493,7 @@ def _lab(top: _Table, base: Path) -> LabConfig:
                      poll, wait)
 
 
-def _storage(top: _Table, base: Path) -> str:
+def _storage(top: ConfigTable, base: Path) -> str:
     value = top.get("storage", str, "journal")
     if value == "journal":
         return value
@@ -554,7 +503,7 @@ def _storage(top: _Table, base: Path) -> str:
             raise top.fail("storage", "= 'journal:' needs a file path, e.g. 'journal:optuna.journal'")
         return f"journal:{(base / path).resolve()}"
     if re.match(r"^[a-z][a-z0-9+]*://", value):
-        return check_url(value, f"{top.src}: storage")  # no password, any form
+        return check_url(value, f"{top.source}: storage")  # no password, any form
     raise top.fail("storage", f"= {value!r}; give 'journal', 'journal:PATH' or an RDB URL such as "
                               "'sqlite:///campaign.db' or 'postgresql://user@host/db'")
 
@@ -563,9 +512,9 @@ def _check_limits(space: SearchSpace, scene_path: Path, src: Path) -> None:
     """Every material of ``[space.limits]`` must be a material of the scene."""
     if not space.limits:
         return
-    import tomllib
+    from fem.output.io import read_toml
 
-    mats = tomllib.loads(scene_path.read_text()).get("materials", [])
+    mats = read_toml(scene_path, "scene file").get("materials", [])
     names = [m.get("name") for m in mats if isinstance(m, Mapping)]
     bad = sorted(set(space.limits) - set(names))
     if bad:
@@ -609,7 +558,7 @@ def load_config(path: str | os.PathLike[str]) -> CampaignConfig:
         data = read_toml(src, "campaign config")
     except FemError as exc:
         raise LoopError(str(exc)) from None
-    top = _Table(data, "", src)
+    top = ConfigTable(data, "", LoopError, src)
     top.check(_TOP)
     _check_numbers(data, "", src)
     base = src.parent

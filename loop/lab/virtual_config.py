@@ -12,12 +12,13 @@ names the key.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import asdict, dataclass, fields
 from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from fem.errors import FemError
+from fem.output.io import read_toml
 from loop.errors import LoopError
 
 #: Largest value of a float setting: anything above is a unit slip or a typo, not a lab.
@@ -201,11 +202,9 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> VirtualLabC
         if not p.is_file():
             raise LoopError(f"--config {p}: no such file")
         try:
-            data = tomllib.loads(p.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError) as exc:
-            raise LoopError(f"--config {p}: cannot read it as UTF-8 text ({exc})") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise LoopError(f"--config {p} is not valid TOML: {exc}") from None
+            data = read_toml(p, "--config")
+        except FemError as exc:
+            raise LoopError(str(exc)) from None
         extra = sorted(set(data) - {"virtual_lab"})
         if extra:
             raise LoopError(f"--config {p}: unknown table(s) {extra}; put the parameters in [virtual_lab]")
