@@ -55,6 +55,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from fem.errors import FemError
+from fem.grasp import defaults as grasp_defaults
 from fem.grasp.objects import approach_height, make_object, pose_transform
 from surrogate.errors import SurrogateError
 from surrogate.response import ActuatedSurface
@@ -62,16 +63,12 @@ from surrogate.response import ActuatedSurface
 __all__ = ["CLEARANCE_MM", "CONTACT_FEATURES", "CONTACT_STIFFNESS", "FACING_TOL", "MARGIN_MM", "TRAVEL_FRACTION",
            "contact_features", "grasp_contact_features", "grasp_key", "transformed_contact_features"]
 
-#: Gap left when the object is raised into the undeformed gripper (the lab's default).
-CLEARANCE_MM = 0.5
-#: Distance within which a surface node counts as touching the object (the lab's default contact margin).
-MARGIN_MM = 1.5
-#: Pull-out travel as a fraction of the object's height (the lab's default).
-TRAVEL_FRACTION = 0.75
-#: Contact penalty per unit area (N/mm^2 per mm; the lab's default).
-CONTACT_STIFFNESS = 5.0
-#: Coin thickness (the paper gives only its radius; the lab's default).
-COIN_THICKNESS_MM = 3.0
+#: The lab's defaults (:mod:`fem.grasp.defaults`): approach gap, contact margin, pull-out travel, contact penalty.
+CLEARANCE_MM = grasp_defaults.APPROACH_CLEARANCE_MM
+MARGIN_MM = grasp_defaults.CONTACT_MARGIN_MM
+TRAVEL_FRACTION = grasp_defaults.PULLOUT_TRAVEL_FRACTION
+CONTACT_STIFFNESS = grasp_defaults.CONTACT_STIFFNESS_N_PER_MM3
+COIN_THICKNESS_MM = grasp_defaults.COIN_THICKNESS_MM
 #: :math:`|n \\cdot d|` below which a normal counts as across the lift (a side face: neither blocking nor pressing out).
 FACING_TOL = 1e-9
 _PULLOUT = (25, 50, 100)

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from fem.errors import FemError
+from fem.grasp import defaults as grasp_defaults
 from fem.output.io import read_toml
 from loop.errors import LoopError
 
@@ -127,15 +128,15 @@ class VirtualLabConfig:
     collapse_stroke_mm: float = 0.0
     leak_half_ratio: float = 0.001
     friction_coefficient: float = 0.6
-    contact_stiffness_N_per_mm3: float = 5.0
+    contact_stiffness_N_per_mm3: float = grasp_defaults.CONTACT_STIFFNESS_N_PER_MM3
     object_lateral_compliance_mm_per_N: float = 20.0
-    contact_margin_mm: float = 1.5
+    contact_margin_mm: float = grasp_defaults.CONTACT_MARGIN_MM
     max_contact_nodes: int = 120
     pullout_steps: int = 12
-    pullout_travel_fraction: float = 0.75
+    pullout_travel_fraction: float = grasp_defaults.PULLOUT_TRAVEL_FRACTION
     relinearisations: int = 1
-    approach_clearance_mm: float = 0.5
-    coin_thickness_mm: float = 3.0
+    approach_clearance_mm: float = grasp_defaults.APPROACH_CLEARANCE_MM
+    coin_thickness_mm: float = grasp_defaults.COIN_THICKNESS_MM
     hold_threshold_N: float = 0.05
     noise_cv: float = 0.12
     noise_floor_N: float = 0.01
