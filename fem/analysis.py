@@ -266,6 +266,23 @@ class Model:
         return K
 
     # --- helpers ------------------------------------------------------------------
+    def solver_state(self) -> tuple[dict, np.ndarray]:
+        """What the next analysis depends on besides the design: the solvers' adaptive state (JSON-able) and the
+        last displacement, the warm start of an iterative (float32-refined) elastic solve (empty when none)."""
+        state = {"elastic": self.elastic_solver.state_dict(),
+                 "pressure": self.pressure_solver.state_dict() if self.darcy is not None else {}}
+        return state, (np.zeros(0) if self._last_u is None else self._last_u.copy())
+
+    def load_solver_state(self, state: dict, last_u: np.ndarray) -> None:
+        """Restore :meth:`solver_state`, so that a resumed run solves exactly as the uninterrupted one would."""
+        self.elastic_solver.load_state_dict(state.get("elastic", {}))
+        if self.darcy is not None:
+            self.pressure_solver.load_state_dict(state.get("pressure", {}))
+        if last_u.size and last_u.shape != (int(self.free_u.sum()),):
+            raise FemError(f"a checkpoint's warm start has {last_u.size} values, the scene has "
+                           f"{int(self.free_u.sum())} free dofs")
+        self._last_u = last_u.copy() if last_u.size else None
+
     def check_design(self, x: np.ndarray, field_name: str = "design") -> np.ndarray:
         """Validate and flatten a design to shape ``(m, nel)``."""
         x = np.asarray(x, dtype=float)

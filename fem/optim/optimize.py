@@ -254,12 +254,14 @@ class _Loop:
     # --- checkpoints --------------------------------------------------------------
     def save(self, path: Path, fingerprint: str, seconds: float, finished: tuple[str, str] | None = None) -> None:
         state = {f"mma_{k}": np.asarray(v) for k, v in self.mma.state_dict().items()}
+        solver_state, last_u = self.model.solver_state()
         atomic_save_npz(
             path, x=self.x, iteration=np.array(self.iteration), scale=np.array(self.scale),
             finished=np.array(json.dumps(finished)),
             initial_cost=np.array(self.initial_cost), seconds=np.array(seconds),
             history=np.array(json.dumps(self.history)), cost=np.array(json.dumps(self.cost.parameters())),
-            fingerprint=np.array(fingerprint), **state,
+            fingerprint=np.array(fingerprint), solver_state=np.array(json.dumps(solver_state)), warm_start_u=last_u,
+            **state,
         )
 
     def load(self, path: Path, fingerprint: str) -> bool:
@@ -288,6 +290,9 @@ class _Loop:
             cost = CostFunction(**json.loads(str(data["cost"])))
             finished = json.loads(str(data["finished"]))
             self.mma.load_state_dict(state)
+            if "solver_state" in data:  # checkpoints written before the solver state was recorded lack it
+                self.model.load_solver_state(json.loads(str(data["solver_state"])),
+                                             np.asarray(data["warm_start_u"], dtype=float))
         except (KeyError, ValueError, TypeError) as exc:
             raise corrupt(f"corrupt entries ({type(exc).__name__}: {exc})") from None
         self.x, self.iteration, self.scale, self.initial_cost = x, iteration, scale, initial_cost

@@ -116,6 +116,19 @@ class LinearSolver(ABC):
     #: Refinement steps :meth:`solve` may take with :meth:`_correct` while the accuracy check fails.
     polish: int = 0
 
+    def state_dict(self) -> dict:
+        """The adaptive state that decides how the next matrix is treated (JSON-able), for checkpoints.
+
+        A resumed optimisation loads it (:meth:`load_state_dict`) so that its next solves take the same path as
+        the uninterrupted run's; a backend without such state returns ``{}``.
+        """
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what :meth:`state_dict` returned (before the next :meth:`prepare`)."""
+        if state:
+            raise FemError(f"solver {self.name}: a checkpoint holds solver state {sorted(state)} it does not have")
+
     def _correct(self, r: np.ndarray) -> tuple[np.ndarray, int]:
         """An approximate solution of ``A d = r`` and its iterations (backends with ``polish > 0``)."""
         raise NotImplementedError

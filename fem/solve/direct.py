@@ -116,6 +116,20 @@ class DirectSolver(LinearSolver):
         den = np.where(den > 0, den, 1.0)
         return float(np.max(np.abs(r).max(axis=0) / den)), "backward error"
 
+    def state_dict(self) -> dict:
+        """``precision = 'auto'``'s state: the factor's precision, a pending switch, matrices since the switch."""
+        return {"single": self._single, "switch_pending": self._switch_pending,
+                "double_matrices": self._double_matrices}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue with the precision state of :meth:`state_dict` (a factor is built at the next matrix)."""
+        if not state:
+            return
+        if bool(state["single"]) != self._single:
+            self._use_precision(bool(state["single"]))
+        self._switch_pending = bool(state["switch_pending"])
+        self._double_matrices = int(state["double_matrices"])
+
     def _use_precision(self, single: bool) -> None:
         if self._pardiso is not None:
             self._pardiso.release()
