@@ -388,28 +388,37 @@ def optimize(
             status, reason = _iterate(loop, settings, bar, ckpt, fingerprint, t_start)
             if ckpt is not None:
                 loop.save(ckpt, fingerprint, loop.seconds_before + time.perf_counter() - t_start, (status, reason))
-        try:
-            ev_final, final_cost, _ = loop.evaluate(loop.x)
-        except FemError as exc:  # the cost itself failed (an overflowing penalty): report, do not raise
-            ev_final, final_cost = loop.model.evaluate(loop.x, gradients=()), float("nan")
-            status, reason = "failed", (reason if status == "failed" else f"final cost: {exc}")
-        if not already_finished:
-            # the iteration lines show the design each step started from; this is the design the steps ended with
-            bar.final(loop.iteration, cost=final_cost, SE=ev_final.strain_energy_mJ,
-                      D=ev_final.output_displacement_mm, EL=ev_final.energy_loss)
+        design = _finish(loop, loop.x, status, reason, loop.iteration, None if already_finished else bar,
+                         loop.seconds_before + time.perf_counter() - t_start)
     finally:
         if not isinstance(progress, Progress):
             bar.close()
-    if status != "failed" and not final_cost < loop.initial_cost:
-        status, reason = "failed", (f"no better than its start: cost {final_cost:.6g} vs initial "
+    return replace(design, already_finished=already_finished)
+
+
+def _finish(loop: _Loop, x: np.ndarray, status: str, reason: str, iterations: int, bar: Progress | None,
+            seconds: float) -> Design:
+    """The one final step of every optimiser: analyse ``x`` and decide its status.
+
+    A run ends ``failed`` (whatever its optimiser said) when the cost of ``x`` cannot be computed (an
+    overflowing penalty: reported, not raised), when ``x`` is no better than the start, or when the final
+    analysis misses its tolerance. ``bar`` (None: a finished run resumed, nothing new to show) gets the final
+    line: the iteration lines show the design each step started from, this is the design the steps ended with.
+    """
+    try:
+        ev, value, _ = loop.evaluate(x)
+    except FemError as exc:
+        ev, value = loop.model.evaluate(x, gradients=()), float("nan")
+        status, reason = "failed", (reason if status == "failed" else f"final cost: {exc}")
+    if bar is not None:
+        bar.final(iterations, cost=value, SE=ev.strain_energy_mJ, D=ev.output_displacement_mm, EL=ev.energy_loss)
+    if status != "failed" and not value < loop.initial_cost:
+        status, reason = "failed", (f"no better than its start: cost {value:.6g} vs initial "
                                     f"{loop.initial_cost:.6g} ({reason})")
-    if status != "failed" and not ev_final.converged:
-        status, reason = "failed", f"final analysis: {ev_final.reason}"
-    return Design(
-        x=loop.x, evaluation=ev_final, status=status, reason=reason, iterations=loop.iteration,
-        seconds=loop.seconds_before + time.perf_counter() - t_start, cost=loop.cost, cost_value=final_cost,
-        initial_cost=loop.initial_cost, history=loop.history, already_finished=already_finished,
-    )
+    if status != "failed" and not ev.converged:
+        status, reason = "failed", f"final analysis: {ev.reason}"
+    return Design(x=x, evaluation=ev, status=status, reason=reason, iterations=iterations, seconds=seconds,
+                  cost=loop.cost, cost_value=value, initial_cost=loop.initial_cost, history=loop.history)
 
 
 def _iterate(loop: _Loop, settings: Settings, bar: Progress, ckpt: Path | None, fingerprint: str,
@@ -492,9 +501,11 @@ def _optimize_nlopt(loop: _Loop, progress: bool | Progress) -> Design:
                       initial_cost=float("nan"))
     shape = loop.x.shape
     clock = {"t": t0}
+    last_good = {"x": loop.x0}  # the last design whose cost could be computed
 
     def evaluate(xf: np.ndarray):
         ev, value, grad = loop.evaluate(xf.reshape(shape))
+        last_good["x"] = xf.reshape(shape).copy()
         if not ev.converged:
             raise _AnalysisFailedError(ev, f"analysis failed: {ev.reason}")
         fval, dfdx = loop.constraints(ev)
@@ -518,17 +529,11 @@ def _optimize_nlopt(loop: _Loop, progress: bool | Progress) -> Design:
             return Design(x=loop.x0, evaluation=exc.evaluation, status="failed", reason=exc.reason,
                           iterations=len(loop.history), seconds=time.perf_counter() - t0, cost=loop.cost,
                           cost_value=float("nan"), initial_cost=loop.initial_cost, history=loop.history)
-        x = res.x.reshape(shape)
-        ev, value, _ = loop.evaluate(x)
-        bar.final(res.iterations, cost=value, SE=ev.strain_energy_mJ, D=ev.output_displacement_mm,
-                  EL=ev.energy_loss)
+        except FemError as exc:  # the cost failed at a trial point (an overflowing penalty): as the MMA path does
+            return _finish(loop, last_good["x"], "failed", f"iteration {len(loop.history)}: {exc}",
+                           len(loop.history), bar, time.perf_counter() - t0)
+        status = {"converged": "converged", "max_iter": "max_iter"}.get(res.status, "failed")
+        return _finish(loop, res.x.reshape(shape), status, res.reason, res.iterations, bar, time.perf_counter() - t0)
     finally:
         if not isinstance(progress, Progress):
             bar.close()
-    status = {"converged": "converged", "max_iter": "max_iter"}.get(res.status, "failed")
-    reason = res.reason
-    if status != "failed" and not value < loop.initial_cost:
-        status, reason = "failed", f"no better than its start: cost {value:.6g} vs {loop.initial_cost:.6g}"
-    return Design(x=x, evaluation=ev, status=status, reason=reason, iterations=res.iterations,
-                  seconds=time.perf_counter() - t0, cost=loop.cost, cost_value=value,
-                  initial_cost=loop.initial_cost, history=loop.history)

@@ -456,3 +456,26 @@ def test_a_settled_cost_counts_as_converged_only_when_feasible() -> None:
     assert _stopping_rule(_history(moving), s, initial_cost=0.0, magnitude=1.0) is None
     infeasible = [dict(h, max_constraint=0.05) for h in _history(settled)]
     assert _stopping_rule(infeasible, s, initial_cost=0.0, magnitude=1.0) is None
+
+
+@pytest.mark.parametrize("optimizer", ["mma", "nlopt_mma", "nlopt_ccsaq"])
+def test_every_optimizer_reports_a_cost_that_fails_mid_run_as_failed(optimizer: str, monkeypatch) -> None:
+    """One failure handling: the cost raising at the 4th evaluation (an overflowing penalty) ends the run
+    ``failed`` with the iteration named, for the own MMA and NLopt alike (NLopt's path raised before)."""
+    from fem.physics.costs import CostFunction
+
+    real = CostFunction.value_and_gradient
+    calls = {"n": 0}
+
+    def failing(self, ev):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise FemError("the exponential penalty overflows")
+        return real(self, ev)
+
+    monkeypatch.setattr(CostFunction, "value_and_gradient", failing)
+    scene = scene_from_dict(small_gripper(2, 1))
+    d = optimize(scene, scene.uniform_design(), Settings(cost="lin", max_iter=10, optimizer=optimizer),
+                 progress=False)
+    assert d.status == "failed" and "the exponential penalty overflows" in d.reason, (d.status, d.reason)
+    assert d.reason.startswith("iteration ")
