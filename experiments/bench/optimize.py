@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _start_design(scene) -> np.ndarray:
-    from loop.cppn import genome_for_design, initial_design
+    from loop.design.cppn import genome_for_design, initial_design
 
     genome = genome_for_design(12, np.random.default_rng(2024))
     fields = initial_design(genome, scene.grid.shape, scene.limits)

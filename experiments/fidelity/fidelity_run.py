@@ -68,7 +68,7 @@ def optimise(level_name: str, d: int, base: str, runs: Path, settings_table: dic
     from fem.optim.optimize import optimize
     from fem.output.io import atomic_write_json, atomic_write_text
     from fem.output.run_folder import write_run
-    from loop.cppn import genome_for_design, initial_design
+    from loop.design.cppn import genome_for_design, initial_design
 
     folder = run_dir(runs, level_name, d)
     folder.mkdir(parents=True, exist_ok=True)

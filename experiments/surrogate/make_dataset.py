@@ -17,7 +17,7 @@ Steps
    paper's five sets (``unpen``, ``lin`` n = 1,
    ``exp`` n = 1, 2, 4), each with its own seed so that no two sets share
    their initial patterns, run by the baseline runner
-   (:func:`loop.baseline.run_set`) with ``max_iter`` MMA iterations.
+   (:func:`loop.baseline.run.run_set`) with ``max_iter`` MMA iterations.
 2. **Archive.** A flat design archive ``OUT/designs/<set>-d<dd>`` of links
    to the run folders (the design id is the link's name).
 3. **Grasps.** Two campaign rounds (designs 0-9 of every set in ``r01``,
@@ -154,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     out = Path(args.out).resolve()
 
-    from loop.baseline import load_config, run_set
+    from loop.baseline.run import load_config, run_set
 
     t0 = time.perf_counter()
     if args.from_sets is None and args.from_runs is None:

@@ -135,7 +135,7 @@ def run_design(fidelity: Fidelity, design: TrialDesign, run_dir: str | Path, ori
     from fem.optim import optimize as fem_optimize
     from fem.output.io import atomic_write_json, atomic_write_text
     from fem.output.run_folder import write_run
-    from loop.cppn import initial_design
+    from loop.design.cppn import initial_design
 
     run_dir = Path(run_dir)
     t0 = time.perf_counter()

@@ -167,7 +167,7 @@ class Campaign:
     def start(self) -> None:
         """Create the campaign folder and record the config, or check that it matches the recorded one."""
         from fem.output.io import atomic_write_json
-        from loop.baseline import provenance
+        from loop.baseline.run import provenance
 
         with self.paths.locked():
             self.paths.create()

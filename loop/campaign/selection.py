@@ -5,7 +5,7 @@ objective gives one rank per distinct value), then by the first value.
 
 Batch (:func:`select_batch`): greedy max-min over the thresholded material
 maps (``design.npz['material_map']``) with the Hamming distance
-:func:`loop.diversity.hamming` (the fraction of elements whose material
+:func:`loop.design.diversity.hamming` (the fraction of elements whose material
 differs): the best-ranked candidate first, then repeatedly the candidate whose
 smallest distance to the batch so far is largest (ties: the better-ranked).
 Designs on different grids are compared after nearest-neighbour resampling to
@@ -77,7 +77,7 @@ def select_batch(run_dirs: Sequence[Path], order: Sequence[int], k: int, diversi
     order = list(order)
     if not diversity or len(order) <= k:
         return order[:k]
-    from loop.diversity import hamming
+    from loop.design.diversity import hamming
 
     maps = {i: _material_map(run_dirs[i]) for i in order}
     shape = maps[order[0]].shape

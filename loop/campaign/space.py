@@ -2,7 +2,7 @@
 
 A trial draws, in this order (parameter names in quotes)::
 
-    'schema'            one-choice categorical, loop.cppn.SCHEMA (pins the conventions)
+    'schema'            one-choice categorical, loop.design.cppn.SCHEMA (pins the conventions)
     'weight_std'        one-choice categorical, the weight scale sigma_w of the space
     'coord_scale'       s, log-uniform in [s_lo, s_hi]
     'n_layers'          L, integer in [L_lo, L_hi]
@@ -25,14 +25,14 @@ and the genome's weights are the fan-in scaled draws
 
 A uniform variable on :math:`[-\\sqrt{3}, \\sqrt{3}]` has mean 0 and variance 1,
 so the random sampler draws weights and biases with the mean and variance of
-:func:`loop.cppn.random_genome` (``N(0, sigma_w^2 / n_in)`` and
+:func:`loop.design.cppn.random_genome` (``N(0, sigma_w^2 / n_in)`` and
 ``N(0, sigma_b^2)``): the open-loop baseline over this space has the paper's
 first two moments. The sampler sees bounded, unit-scaled weights whatever the
 layer widths, which is what TPE and CMA-ES want.
 
 :func:`genome_from_trial` needs only the trial's ``params`` (the scale
 ``sigma_w`` is one of them), so any finished trial of any campaign reads back
-into the :class:`loop.cppn.Genome` that was evaluated, bit for bit: both go
+into the :class:`loop.design.cppn.Genome` that was evaluated, bit for bit: both go
 through the same arithmetic on the same stored floats.
 """
 
@@ -43,7 +43,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any, Protocol
 
-from loop.cppn import ACTIVATIONS, INPUTS, SCHEMA, Genome
+from loop.design.cppn import ACTIVATIONS, INPUTS, SCHEMA, Genome
 from loop.errors import LoopError
 
 __all__ = ["Z_BOUND", "SearchSpace", "TrialDesign", "design_from_params", "genome_from_trial", "suggest_design"]
@@ -84,9 +84,9 @@ class SearchSpace:
     units : (int, int)
         Units per hidden layer, inclusive range (the paper: 16).
     activations : tuple of str
-        Choices per unit, names of :data:`loop.cppn.ACTIVATIONS`.
+        Choices per unit, names of :data:`loop.design.cppn.ACTIVATIONS`.
     weight_std, bias_std : float
-        ``sigma_w`` and ``sigma_b`` of the module docstring (as in :func:`loop.cppn.random_genome`).
+        ``sigma_w`` and ``sigma_b`` of the module docstring (as in :func:`loop.design.cppn.random_genome`).
     coord_scale : (float, float)
         Range of the input scale ``s`` (log-uniform).
     cost_n : (float, float) or None

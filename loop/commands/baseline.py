@@ -1,13 +1,13 @@
 """``gripforge baseline CONFIG [--workers N] [--designs a-b] [--level L] [--init cppn|uniform] [--out DIR]``.
 
-Runs (or finishes) one set of the paper's open-loop baseline, see :mod:`loop.baseline`.
+Runs (or finishes) one set of the paper's open-loop baseline, see :mod:`loop.baseline.run`.
 """
 
 from __future__ import annotations
 
 import argparse
 
-from loop.baseline import INITS, load_config, parse_designs, run_set
+from loop.baseline.run import INITS, load_config, parse_designs, run_set
 
 
 def cmd_baseline(args: argparse.Namespace) -> int:

@@ -95,7 +95,7 @@ def campaign_benchmark(tmp: Path) -> tuple:
 
 def surrogate_make_dataset(tmp: Path) -> tuple:
     """From one finished baseline set of the miniature gripper (``--from-sets``), without the retraining step."""
-    from loop.baseline import load_config, run_set
+    from loop.baseline.run import load_config, run_set
 
     run_set(load_config(write_set_config(tmp / "set", name="lin", designs=1, max_iter=1)), workers=1, log=None)
     set_dir = tmp / "set" / "runs" / "tiny" / "lin"

@@ -14,7 +14,7 @@ from fem.fidelity.section import section_scene_dict, section_selector
 from fem.physics.filters import DensityFilter
 from fem.physics.sealed_load import sealed_scene_dict
 from fem.scene import load_scene, scene_from_dict
-from loop.cppn import genome_for_design, initial_design
+from loop.design.cppn import genome_for_design, initial_design
 from tests.fem.scenes import small_gripper
 
 GRIPPER = "experiments/scenes/gripper.toml"

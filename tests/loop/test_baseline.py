@@ -12,8 +12,8 @@ import pytest
 import fem.optim.optimize
 from fem.output.progress import Progress
 from fem.scene import load_scene as scene_of
-from loop.baseline import design_genome, initial_variables, load_config, parse_designs, run_set
-from loop.cppn import Genome, layers_for_design
+from loop.baseline.run import design_genome, initial_variables, load_config, parse_designs, run_set
+from loop.design.cppn import Genome, layers_for_design
 from loop.errors import LoopError
 from tests.loop.tiny import gripforge, write_set_config
 

@@ -20,7 +20,7 @@ from loop.campaign.runner import run_campaign
 from loop.campaign.space import genome_from_trial
 from loop.campaign.state import CampaignPaths
 from loop.campaign.storage import full_study_name, open_storage, round_study_name
-from loop.cppn import Genome
+from loop.design.cppn import Genome
 from tests.loop.campaign_helpers import ROOT, write_campaign
 
 PNG = b"\x89PNG\r\n\x1a\n"

@@ -13,7 +13,7 @@ from loop.campaign.config import load_config
 from loop.campaign.selection import pareto_ranks, rank, select_batch
 from loop.campaign.space import Z_BOUND, SearchSpace, design_from_params, genome_from_trial, suggest_design
 from loop.campaign.storage import make_sampler, open_storage
-from loop.cppn import Genome, pattern
+from loop.design.cppn import Genome, pattern
 from loop.errors import LoopError
 from tests.loop.campaign_helpers import write_campaign
 

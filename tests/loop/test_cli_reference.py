@@ -7,14 +7,14 @@ from pathlib import Path
 import pytest
 
 from loop.cli import build_parser
-from loop.cli_reference import commands, render
+from loop.commands.reference import commands, render
 
 PAGE = Path(__file__).resolve().parents[2] / "docs" / "cli.md"
 
 
 def test_the_committed_page_is_what_the_parser_writes() -> None:
     text = PAGE.read_text(encoding="utf-8")
-    assert render(text) == text, "docs/cli.md is stale: run python -m loop.cli_reference docs/cli.md"
+    assert render(text) == text, "docs/cli.md is stale: run python -m loop.commands.reference docs/cli.md"
 
 
 def test_every_option_of_every_command_is_in_the_page() -> None:
@@ -36,7 +36,7 @@ def test_a_new_option_makes_the_page_stale(monkeypatch: pytest.MonkeyPatch) -> N
         sub.choices["analyze"].add_argument("--brand-new", help="an option nobody documented")
         return parser
 
-    monkeypatch.setattr("loop.cli_reference.build_parser", with_extra_option)
+    monkeypatch.setattr("loop.commands.reference.build_parser", with_extra_option)
     text = PAGE.read_text(encoding="utf-8")
     assert "--brand-new" in render(text) and render(text) != text
     assert cli.build_parser is build_parser  # the real parser is untouched

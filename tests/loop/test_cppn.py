@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from loop.cppn import (
+from loop.design.cppn import (
     ACTIVATIONS,
     SCHEMA,
     Genome,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from loop.diversity import hamming, jaccard, rms, set_diversity
+from loop.design.diversity import hamming, jaccard, rms, set_diversity
 from loop.errors import LoopError
 
 

@@ -1,7 +1,7 @@
 """The configuration of one open-loop baseline set: its TOML file, read and checked.
 
-See :mod:`loop.baseline` for what a set is and runs; this module holds what both the runner and the report
-(:mod:`loop.baseline_report`) read: :class:`SetConfig`, :func:`load_config` and the set's scene.
+See :mod:`loop.baseline.run` for what a set is and runs; this module holds what both the runner and the report
+(:mod:`loop.baseline.report`) read: :class:`SetConfig`, :func:`load_config` and the set's scene.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ class SetConfig:
     out_root : Path
         Output root; the set lives in ``out_root / level / name``.
     cppn : dict
-        Keyword arguments of :func:`loop.cppn.random_genome`.
+        Keyword arguments of :func:`loop.design.cppn.random_genome`.
     """
 
     name: str

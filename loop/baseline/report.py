@@ -8,7 +8,7 @@ Per set (``out/<level>/<set>/``):
   threshold, iterations, seconds (and the reason, CSV only);
 * ``summary.json``: counts by status, sealed designs, ranges of SE, D and EL
   over the succeeded designs (status converged, max_iter or stalled),
-  seconds per design, the diversity (:mod:`loop.diversity`) of all finished
+  seconds per design, the diversity (:mod:`loop.design.diversity`) of all finished
   and of the succeeded designs, and the (SE, D) points of the Pareto plot;
 * ``sheet.png`` and a missing ``overview.png`` per design.
 
@@ -28,9 +28,9 @@ from typing import Any
 import numpy as np
 
 from fem.output.io import atomic_write_json, atomic_write_text
-from loop.baseline_config import SetConfig, set_scene
-from loop.baseline_plots import SUCCESS, plot_overview, plot_pareto, plot_sheet
-from loop.diversity import set_diversity
+from loop.baseline.config import SetConfig, set_scene
+from loop.baseline.plots import SUCCESS, plot_overview, plot_pareto, plot_sheet
+from loop.design.diversity import set_diversity
 
 __all__ = ["collect_rows", "design_row", "level_summaries", "write_level_reports", "write_reports"]
 
@@ -210,6 +210,7 @@ def write_level_reports(level_dir: Path) -> dict[str, Path]:
             s["set"], s["label"], s["init"], f"{s['finished']}/{s['designs']}", str(s["succeeded"]),
             str(s["sealed_succeeded"]), span(rng["SE_mJ"]), span(rng["D_mm"]), _fmt(dv["hamming"]),
             _fmt(dv["jaccard"]), _fmt(dv["r1_rms"]), _fmt(s["seconds_per_design"]["mean"])]) + " |")
-    lines += ["", "Diversity: mean pairwise distance over all finished designs of the set (loop/diversity.py).", ""]
+    lines += ["", "Diversity: mean pairwise distance over all finished designs of the set "
+              "(loop/design/diversity.py).", ""]
     files["sets.md"] = atomic_write_text(Path(level_dir) / "sets.md", "\n".join(lines))
     return files

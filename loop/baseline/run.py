@@ -14,7 +14,7 @@ only 1 or 2 layers). The rng depends on ``(seed, d)`` only, so one design
 reruns alone (``--designs 7``) with the same genome, and sets that share a
 seed share their initial patterns: they differ in the cost function only.
 The one pattern seeds every material, scaled to each material's volume
-limit (:func:`loop.cppn.initial_design`). ``init = 'uniform'`` starts every
+limit (:func:`loop.design.cppn.initial_design`). ``init = 'uniform'`` starts every
 design from the scene's uniform densities instead (the conventional start;
 its designs are all the same, which the diversity measure shows).
 
@@ -58,9 +58,9 @@ from typing import Any
 
 import numpy as np
 
-from loop.baseline_config import INITS, SetConfig, load_config, set_scene
-from loop.baseline_report import write_reports
-from loop.cppn import Genome, genome_for_design, initial_design, layers_for_design, pattern
+from loop.baseline.config import INITS, SetConfig, load_config, set_scene
+from loop.baseline.report import write_reports
+from loop.design.cppn import Genome, genome_for_design, initial_design, layers_for_design, pattern
 from loop.errors import LoopError
 
 __all__ = ["INITS", "DesignOutcome", "SetConfig", "SetReport", "design_genome", "design_rng", "initial_variables",
@@ -143,7 +143,7 @@ def run_design(cfg: SetConfig, d: int) -> DesignOutcome:
         from fem.analysis import Model
         from fem.optim.optimize import optimize
         from fem.output.run_folder import write_run
-        from loop.baseline_plots import plot_overview, plot_pattern
+        from loop.baseline.plots import plot_overview, plot_pattern
 
         scene = set_scene(cfg.scene_path)
         x0, pat, genome = initial_variables(cfg, scene, d)

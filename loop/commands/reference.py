@@ -3,7 +3,7 @@
 Each ``### `gripforge CMD``` section of the page (its help line, description,
 usage and table of arguments) is generated from :func:`loop.cli.build_parser`,
 so the page cannot drift from ``--help``; the prose between the sections is
-kept as written. Run ``python -m loop.cli_reference docs/cli.md`` after
+kept as written. Run ``python -m loop.commands.reference docs/cli.md`` after
 changing a command's options; a test checks that the page is current.
 """
 
@@ -94,7 +94,7 @@ def render(page: str) -> str:
     missing = sorted(set(found) - seen)
     if missing:
         raise ValueError(f"docs/cli.md: no section for {', '.join('gripforge ' + m for m in missing)}; add a "
-                         "'### `gripforge CMD`' heading where it belongs and run python -m loop.cli_reference")
+                         "'### `gripforge CMD`' heading where it belongs and run python -m loop.commands.reference")
     return "\n".join(out) + "\n"
 
 
