@@ -141,8 +141,8 @@ def run_workers(folder: Path, url: str, n: int, trials: int, max_iter: int) -> d
     cfg = load_config(path)
     coordinator = Campaign(cfg, log=None, poll_s=0.2, options=ClusterOptions(stale_after_s=120.0))
     coordinator.start()
-    coordinator.round_scorer(1)
-    study = coordinator.round_study(1)
+    coordinator.scoring.round_scorer(1)
+    study = coordinator.trials.round_study(1)
     coordinator.publish_round(1, "trials")
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     before = loadavg()
@@ -153,8 +153,8 @@ def run_workers(folder: Path, url: str, n: int, trials: int, max_iter: int) -> d
                "--workdir", str(folder / f"w{n}-{i}"), "--poll", "0.2", "--summary", str(folder / f"w{n}-{i}.json")]
         procs.append(subprocess.Popen(cmd, env=env, cwd=folder, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                       text=True))
-    while coordinator.next_step(study, trials) != "done":
-        coordinator.recover_stale(1, study)
+    while coordinator.trials.next_step(study, trials) != "done":
+        coordinator.trials.recover_stale(1, study)
         if any(p.poll() not in (None, 0) for p in procs):
             raise RuntimeError(f"a worker failed: {[p.stderr.read()[-2000:] for p in procs if p.poll()]}")
         time.sleep(0.2)

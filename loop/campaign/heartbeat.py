@@ -10,7 +10,7 @@ compared across machines, so skew does not matter. A coordinator that starts
 anew (or resumes) has seen no beat yet and so waits one full timeout before
 it fails anything. A stale trial is told FAIL with ``fail_reason`` and,
 when it was an asked trial of the round, its parameters are enqueued again
-(:meth:`loop.campaign.runner.Campaign.recover_stale`).
+(:meth:`loop.campaign.trials.Trials.recover_stale`).
 
 The interval is a fifth of the timeout (at least 0.5 s, at most 60 s), so a
 worker misses four beats before its trial is failed; a worker whose beat

@@ -13,7 +13,7 @@ promotion, the lab round and retraining. A worker
 2. per loop: reads the record; while round ``k`` asks trials and has fewer
    than ``trials_per_round`` finished or running, asks one trial of the
    study ``<NAME>/r<kk>`` and evaluates it on the same path the coordinator
-   does (:meth:`loop.campaign.runner.Campaign.evaluate_trial`: TO at the
+   does (:meth:`loop.campaign.trials.Trials.evaluate_trial`: TO at the
    screening level into ``designs/<design id>``, score, heartbeat while it
    runs, the run folder uploaded to the artifact store, tell);
 3. takes the round's scorer from the record at every trial: the prior, or
@@ -38,6 +38,7 @@ from typing import Any
 from loop.campaign.config import CampaignConfig
 from loop.campaign.record import ClusterOptions
 from loop.campaign.runner import Campaign
+from loop.campaign.trials import Trials
 from loop.defaults import under_runs
 from loop.errors import LoopError
 
@@ -96,6 +97,25 @@ def wait_for_record(storage: Any, name: str, wait_s: float, poll_s: float,
         time.sleep(poll_s)
 
 
+class WorkerTrials(Trials):
+    """The trials as a worker runs them: its samplers seeded by its session too."""
+
+    def round_study(self, k: int) -> Any:
+        """Round ``k``'s study with a sampler seeded by (seed, round, trials so far, this worker's session).
+
+        Workers open a round's study at the same moment when it is published; a seed of their own keeps
+        their first (random start-up) draws apart, which the coordinator's rule (the pid only while others
+        run) would not.
+        """
+        from loop.campaign.storage import make_sampler, sampler_seed
+
+        study = super().round_study(k)
+        n = len(study.get_trials(deepcopy=False))
+        study.sampler = make_sampler(self.campaign.cfg.sampler.kind, self.campaign.cfg.sampler.options,
+                                     sampler_seed(self.campaign.cfg.seed, k, n, self.campaign.session))
+        return study
+
+
 class Worker(Campaign):
     """A campaign process that only evaluates trials (module docstring).
 
@@ -119,26 +139,12 @@ class Worker(Campaign):
         super().__init__(cfg, log, poll_s, options)
         self._storage = storage
         self._artifacts_spec = artifacts
-        self.trials = 0
+        self.trials = WorkerTrials(self)
+        self.evaluated = 0
 
     @property
     def artifacts_spec(self) -> str | None:
         return self._artifacts_spec
-
-    def round_study(self, k: int) -> Any:
-        """Round ``k``'s study with a sampler seeded by (seed, round, trials so far, this worker's session).
-
-        Workers open a round's study at the same moment when it is published; a seed of their own keeps
-        their first (random start-up) draws apart, which the coordinator's rule (the pid only while others
-        run) would not.
-        """
-        from loop.campaign.storage import make_sampler, sampler_seed
-
-        study = super().round_study(k)
-        n = len(study.get_trials(deepcopy=False))
-        study.sampler = make_sampler(self.cfg.sampler.kind, self.cfg.sampler.options,
-                                     sampler_seed(self.cfg.seed, k, n, self.session))
-        return study
 
     def scorer_for(self, info: dict) -> Any:
         """The scorer the record names: the prior, or a surrogate version fetched from the artifact store."""
@@ -174,7 +180,7 @@ class Worker(Campaign):
             if record is None:
                 raise LoopError(f"campaign {self.cfg.name}: its record left the storage; was the study deleted?")
             if record.get("state") == "done":
-                self.say(f"{self.cfg.name}: the coordinator says done; {self.trials} trial(s) evaluated here")
+                self.say(f"{self.cfg.name}: the coordinator says done; {self.evaluated} trial(s) evaluated here")
                 break
             r = record.get("round") or {}
             if r.get("status") != "trials":
@@ -182,23 +188,23 @@ class Worker(Campaign):
                 continue
             k, info = int(r["k"]), r.get("scorer") or {}
             if current is None or current[0] != k or current[1] != info:
-                study = self.round_study(k)
+                study = self.trials.round_study(k)
                 scorer = self.scorer_for(info)
                 current = (k, info, study, scorer)
                 self.say(f"{self.cfg.name}: round {k}, scorer {scorer.label}")
             _, _, study, scorer = current
-            if self.next_step(study, self.cfg.trials_per_round) == "ask":
+            if self.trials.next_step(study, self.cfg.trials_per_round) == "ask":
                 (c0, s0), w0 = spent(), time.monotonic()
-                self.evaluate_trial(k, study, scorer, self.cfg.trials_per_round)
+                self.trials.evaluate_trial(k, study, scorer, self.cfg.trials_per_round)
                 (c1, s1), w1 = spent(), time.monotonic()
                 in_trials[0] += c1 - c0
                 in_trials[1] += s1 - s0
                 in_trials[2] += w1 - w0
-                self.trials += 1
+                self.evaluated += 1
             else:
                 time.sleep(self.poll_s)
         calls, seconds = spent()
-        return WorkerResult(self.cfg.name, self.trials, time.monotonic() - t0, in_trials[2], int(in_trials[0]),
+        return WorkerResult(self.cfg.name, self.evaluated, time.monotonic() - t0, in_trials[2], int(in_trials[0]),
                             in_trials[1], calls, seconds, {k: tuple(v) for k, v in stats.items()})
 
 

@@ -343,7 +343,7 @@ def test_a_trial_that_draws_the_genome_another_process_is_running_is_dropped_and
     lines: list[str] = []
     campaign = Campaign(cfg, log=lines.append)
     campaign.start()
-    study = campaign.round_study(1)
+    study = campaign.trials.round_study(1)
     other = study.ask()  # a second coordinator, seeded alike, is optimising this genome right now
     suggest_design(other, cfg.space)
     for key, value in {"origin": "asked", "round": 1, "worker": {"host": "h", "pid": 1, "started": 0.0}}.items():
@@ -352,12 +352,12 @@ def test_a_trial_that_draws_the_genome_another_process_is_running_is_dropped_and
     calls: list[str] = []
     _counting(monkeypatch, calls)
     scorer = PriorScorer(cfg.acquisition)
-    campaign.evaluate_trial(1, study, scorer, cfg.trials_per_round)
+    campaign.trials.evaluate_trial(1, study, scorer, cfg.trials_per_round)
     (dropped,) = study.get_trials(states=(TS.FAIL,))
     assert dropped.params == other.params and dropped.user_attrs["surplus"] is True and calls == []
     assert f"same genome as trial {other.number}" in dropped.user_attrs["fail_reason"]
-    assert campaign.next_step(study, cfg.trials_per_round) == "ask"  # the dropped trial does not count
-    campaign.evaluate_trial(1, study, scorer, cfg.trials_per_round)
+    assert campaign.trials.next_step(study, cfg.trials_per_round) == "ask"  # the dropped trial does not count
+    campaign.trials.evaluate_trial(1, study, scorer, cfg.trials_per_round)
     (done,) = study.get_trials(states=(TS.COMPLETE,))
     assert done.params != other.params and len(calls) == 1 and calls[0] == done.user_attrs["design_id"]
     assert any("drawing again" in line for line in lines)
@@ -380,13 +380,13 @@ def test_the_gate_reads_the_current_models_r2_from_the_latest_retrain_that_resco
     model, _ = reg.load("v1")
     gated = Campaign(replace(cfg, out_root=tmp_path, surrogate=replace(cfg.surrogate, min_cv_r2=card_r2 - 0.5)),
                      log=None)
-    assert gated._withheld("v1") is None  # v1's own card clears the floor
+    assert gated.scoring.withheld("v1") is None  # v1's own card clears the floor
     kept = reg.save(model, metrics={"cv": {"r2": card_r2 - 0.1}, "compared_with": "v1",
                                     "current_cv": {"r2": card_r2 - 0.9}})  # a later retrain, v1 kept
-    assert gated._withheld("v1") == {"version": "v1", "cv_r2": round(card_r2 - 0.9, 4),
+    assert gated.scoring.withheld("v1") == {"version": "v1", "cv_r2": round(card_r2 - 0.9, 4),
                                      "min_cv_r2": card_r2 - 0.5, "cv_r2_from": kept}
     reg.save(model, metrics={"cv": {"r2": 0.0}, "compared_with": "v9"})  # compared with another: no say on v1
-    assert gated._withheld("v1")["cv_r2_from"] == kept
+    assert gated.scoring.withheld("v1")["cv_r2_from"] == kept
 
 
 def test_a_surrogate_that_does_not_beat_the_mean_out_of_fold_leaves_the_round_to_the_prior(campaign, tmp_path):
@@ -400,9 +400,10 @@ def test_a_surrogate_that_does_not_beat_the_mean_out_of_fold_leaves_the_round_to
     r2 = Registry(tmp_path / cfg.name / "registry").card("v1")["metrics"]["cv"]["r2"]
     gated = lambda floor: Campaign(replace(cfg, out_root=tmp_path, surrogate=replace(cfg.surrogate,  # noqa: E731
                                                                                        min_cv_r2=floor)), log=None)
-    assert gated(None)._withheld("v1") is None and gated(r2 - 1.0)._withheld("v1") is None
-    assert gated(r2)._withheld("v1") == {"version": "v1", "cv_r2": round(r2, 4), "min_cv_r2": r2, "cv_r2_from": "v1"}
-    scorer = gated(r2).round_scorer(3)
+    assert gated(None).scoring.withheld("v1") is None and gated(r2 - 1.0).scoring.withheld("v1") is None
+    assert gated(r2).scoring.withheld("v1") == {"version": "v1", "cv_r2": round(r2, 4), "min_cv_r2": r2,
+                                                 "cv_r2_from": "v1"}
+    scorer = gated(r2).scoring.round_scorer(3)
     assert scorer.label == "prior:cost"
     info = CampaignPaths(tmp_path / cfg.name).round(3)["scorer"]
     assert info["kind"] == "prior" and info["withheld"]["version"] == "v1"

@@ -190,20 +190,20 @@ def test_a_trial_of_another_machine_whose_heartbeat_stops_is_failed_with_a_reaso
     coordinator = Campaign(cfg, log=lines.append, options=ClusterOptions(stale_after_s=10.0))
     now = [0.0]
     coordinator.watch.clock = lambda: now[0]
-    study = coordinator.round_study(1)
+    study = coordinator.trials.round_study(1)
     trial = study.ask()  # a worker elsewhere claims it, then dies
     suggest_design(trial, cfg.space)
     for key, value in {"origin": "asked", "round": 1, "heartbeat": {"n": 1},
                        "worker": {"host": "elsewhere", "pid": 4321, "started": 0.0, "session": "s"}}.items():
         trial.set_user_attr(key, value)
-    assert coordinator.recover_stale(1, study) == 0
+    assert coordinator.trials.recover_stale(1, study) == 0
     now[0] = 6.0
     trial.set_user_attr("heartbeat", {"n": 2})
-    assert coordinator.recover_stale(1, study) == 0
+    assert coordinator.trials.recover_stale(1, study) == 0
     now[0] = 15.0
-    assert coordinator.recover_stale(1, study) == 0  # 9 s since the last beat
+    assert coordinator.trials.recover_stale(1, study) == 0  # 9 s since the last beat
     now[0] = 16.5
-    assert coordinator.recover_stale(1, study) == 1
+    assert coordinator.trials.recover_stale(1, study) == 1
     (failed,) = study.get_trials(states=(TS.FAIL,))
     reason = failed.user_attrs["fail_reason"]
     assert reason.startswith("stale: worker pid 4321 on elsewhere sent no heartbeat for 10 s") and "re-asked" in reason
