@@ -20,7 +20,7 @@ so the mean of the field, a material's volume fraction, is preserved exactly
 
 The averaging itself lives in :mod:`fem.fidelity.resample` (the fidelity levels of
 :mod:`fem.fidelity.levels` move designs with it too); this module fixes the canonical
-grid and turns the fem layer's errors into :class:`SurrogateError`.
+grid (:func:`overlap_weights` and :func:`resample_cells` are the fem layer's, re-exported).
 """
 
 from __future__ import annotations
@@ -29,48 +29,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from fem.errors import FemError
-from fem.fidelity import resample as fem_resample
+from fem.fidelity.resample import overlap_weights, resample_cells
 from surrogate.errors import SurrogateError
 
 __all__ = ["CANONICAL_SHAPE", "overlap_weights", "resample_cells", "to_canonical"]
 
 #: Canonical voxel grid ``(nx, ny, nz)`` of the models: the paper's 1 : 1 : 2 domain at 1/3 of its 25 x 25 x 50 grid.
 CANONICAL_SHAPE: tuple[int, int, int] = (16, 16, 32)
-
-
-def overlap_weights(n_in: int, n_out: int) -> np.ndarray:
-    """Overlap matrix :math:`W` (``(n_out, n_in)``) of two uniform partitions of [0, 1].
-
-    See :func:`fem.fidelity.resample.overlap_weights`.
-    """
-    try:
-        return fem_resample.overlap_weights(n_in, n_out)
-    except FemError as exc:
-        raise SurrogateError(str(exc)) from None
-
-
-def resample_cells(field: np.ndarray, shape: Sequence[int]) -> np.ndarray:
-    """Volume-average ``field`` (leading channel axes kept) onto a grid of ``shape``.
-
-    See :func:`fem.fidelity.resample.resample_cells`.
-
-    Parameters
-    ----------
-    field : ndarray
-        Shape ``(..., n_1, ..., n_d)``; the last ``len(shape)`` axes are the grid.
-    shape : sequence of int
-        Target cells per grid axis.
-
-    Returns
-    -------
-    ndarray of float64
-        Shape ``(..., *shape)``.
-    """
-    try:
-        return fem_resample.resample_cells(field, shape)
-    except FemError as exc:
-        raise SurrogateError(str(exc)) from None
 
 
 def to_canonical(fields: np.ndarray, shape: Sequence[int] = CANONICAL_SHAPE) -> np.ndarray:

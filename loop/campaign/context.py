@@ -42,3 +42,16 @@ class CampaignContext(Protocol):
 
     def fetch_folders(self, trials: list) -> int:
         """Bring in the run folders of trials evaluated on other machines."""
+
+
+class CampaignPart:
+    """A part of a campaign (trials, scoring, promotion, retraining), handed the campaign it serves.
+
+    Parameters
+    ----------
+    campaign : CampaignContext
+        The campaign served.
+    """
+
+    def __init__(self, campaign: CampaignContext) -> None:
+        self.campaign = campaign

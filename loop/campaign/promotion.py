@@ -10,21 +10,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from loop.campaign.context import CampaignContext
+from loop.campaign.context import CampaignPart
 from loop.campaign.trials import finished_asked, trial_states
 
 
-class Promotion:
-    """Promotion and batch selection of a campaign's rounds.
-
-    Parameters
-    ----------
-    campaign : CampaignContext
-        The campaign served.
-    """
-
-    def __init__(self, campaign: CampaignContext) -> None:
-        self.campaign = campaign
+class Promotion(CampaignPart):
+    """Promotion and batch selection of a campaign's rounds."""
 
     def promote(self, k: int, study: Any, scorer: Any) -> dict:
         """Optimise the round's best trials at the full level (or reuse their folders on one level)."""

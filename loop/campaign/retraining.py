@@ -10,20 +10,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from loop.campaign.context import CampaignContext
+from loop.campaign.context import CampaignPart
 
 
-class Retraining:
-    """The surrogate retrains of a campaign.
-
-    Parameters
-    ----------
-    campaign : CampaignContext
-        The campaign served.
-    """
-
-    def __init__(self, campaign: CampaignContext) -> None:
-        self.campaign = campaign
+class Retraining(CampaignPart):
+    """The surrogate retrains of a campaign."""
 
     def retrain(self, k: int) -> dict:
         """Retrain the surrogate on every log so far (skipped in the open loop, or with under three designs)."""

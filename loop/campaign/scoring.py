@@ -8,20 +8,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from loop.campaign.context import CampaignContext
+from loop.campaign.context import CampaignPart
 
 
-class Scoring:
-    """The scorer of each round of a campaign.
-
-    Parameters
-    ----------
-    campaign : CampaignContext
-        The campaign served.
-    """
-
-    def __init__(self, campaign: CampaignContext) -> None:
-        self.campaign = campaign
+class Scoring(CampaignPart):
+    """The scorer of each round of a campaign."""
 
     def round_scorer(self, k: int) -> Any:
         """The scorer of round ``k`` (decided once and recorded)."""

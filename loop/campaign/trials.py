@@ -13,7 +13,7 @@ import os
 import time
 from typing import Any
 
-from loop.campaign.context import CampaignContext
+from loop.campaign.context import CampaignContext, CampaignPart
 from loop.errors import LoopError
 
 #: Consecutive trial errors (exceptions, not failed TO) after which the campaign stops: a bug, not a design.
@@ -41,17 +41,11 @@ def finished_asked(study: Any) -> list:
             if t.user_attrs.get("origin") == "asked"]
 
 
-class Trials:
-    """The trials of the campaign's rounds, for one process (a coordinator or a worker).
-
-    Parameters
-    ----------
-    campaign : CampaignContext
-        The campaign served.
-    """
+class Trials(CampaignPart):
+    """The trials of the campaign's rounds, for one process (a coordinator or a worker)."""
 
     def __init__(self, campaign: CampaignContext) -> None:
-        self.campaign = campaign
+        super().__init__(campaign)
         self._errors = 0
 
     def round_study(self, k: int) -> Any:
