@@ -248,10 +248,8 @@ def _failing_amg(model: Model):
     return make_solver(("amg", {"maxiter": 1, "tol": 1e-14, "max_coarse": 10}), model._modes, "elasticity.solver")
 
 
-def test_a_solve_that_misses_its_tolerance_mid_run_fails_the_run(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Start, uniform reference and iteration 0 are analysed with an exact factor; then AMG with one CG iteration."""
-    scene = scene_from_dict(small_gripper(2, 1))
-    model = Model(scene)
+def _fail_solves_from_the_fourth_analysis(monkeypatch: pytest.MonkeyPatch) -> None:
+    """From the 4th analysis on, the elastic solver is AMG with one CG iteration: every solve misses its tolerance."""
     original = Model.evaluate
     calls = {"n": 0}
 
@@ -262,6 +260,13 @@ def test_a_solve_that_misses_its_tolerance_mid_run_fails_the_run(monkeypatch: py
         return original(self, x, gradients)
 
     monkeypatch.setattr(Model, "evaluate", evaluate)
+
+
+def test_a_solve_that_misses_its_tolerance_mid_run_fails_the_run(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Start, uniform reference and iteration 0 are analysed with an exact factor; then AMG with one CG iteration."""
+    scene = scene_from_dict(small_gripper(2, 1))
+    model = Model(scene)
+    _fail_solves_from_the_fourth_analysis(monkeypatch)
     d = optimize(scene, scene.uniform_design(), Settings(cost="lin", max_iter=20), progress=False, model=model)
     assert d.status == "failed"
     assert d.reason.startswith("iteration 1:")
@@ -280,16 +285,7 @@ def test_a_solve_that_misses_its_tolerance_at_the_start_gives_status_failed() ->
 def test_nlopt_solve_failure_mid_run_gives_status_failed(monkeypatch: pytest.MonkeyPatch) -> None:
     scene = scene_from_dict(small_gripper(2, 1))
     model = Model(scene)
-    original = Model.evaluate
-    calls = {"n": 0}
-
-    def evaluate(self, x, gradients=("strain_energy", "output_displacement", "energy_loss", "volume")):
-        calls["n"] += 1
-        if calls["n"] == 4:
-            self.elastic_solver = _failing_amg(self)
-        return original(self, x, gradients)
-
-    monkeypatch.setattr(Model, "evaluate", evaluate)
+    _fail_solves_from_the_fourth_analysis(monkeypatch)
     d = optimize(scene, scene.uniform_design(), Settings(cost="lin", optimizer="nlopt_mma", max_iter=20),
                  progress=False, model=model)
     assert d.status == "failed"
