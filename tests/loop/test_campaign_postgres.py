@@ -163,12 +163,18 @@ def test_a_heartbeat_beats_while_the_block_runs_and_notices_a_trial_finished_els
     trial = study.ask()
     with Heartbeat(study._storage, trial._trial_id, 0.01) as beat:
         first = study.get_trials()[0].user_attrs["heartbeat"]["n"]
-        while study.get_trials()[0].user_attrs["heartbeat"]["n"] < first + 3:
-            time.sleep(0.005)
+        _until(lambda: study.get_trials()[0].user_attrs["heartbeat"]["n"] >= first + 3, 30, "three more beats")
         study.tell(trial, state=TS.FAIL)
-        while not beat.finished_elsewhere:
-            time.sleep(0.005)
+        _until(lambda: beat.finished_elsewhere, 30, "the heartbeat to notice the trial finished elsewhere")
     assert first == 1 and beat.count >= 4
+
+
+def _until(condition, deadline_s: float, what: str) -> None:
+    """Poll ``condition`` every 5 ms; fail the test naming ``what`` after ``deadline_s`` seconds."""
+    t0 = time.monotonic()
+    while not condition():
+        assert time.monotonic() - t0 < deadline_s, f"no {what} in {deadline_s} s"
+        time.sleep(0.005)
 
 
 def test_the_staleness_rule_counts_on_its_own_clock_from_the_last_change():
