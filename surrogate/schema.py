@@ -1,8 +1,8 @@
 """The grasp-log schema, as the surrogate reads it, and the reader of a log store.
 
-One row per grasp. The lab layer (``loop.lab.schema``) owns the schema; the
-surrogate layer may not import ``loop``, so this module mirrors its column
-list and checks every file it reads against it. A log store is a folder; every
+One row per grasp. The columns are defined here, once (:data:`COLUMNS`); the lab
+(``loop.lab.schema``) validates, writes and imports logs with them, and the
+reader below checks every file it reads against them. A log store is a folder; every
 ``*.parquet`` file under it (recursively; hidden names, such as temporary files
 of an interrupted write, are skipped) holds rows.
 
@@ -43,15 +43,50 @@ import pyarrow.parquet as pq
 from surrogate.errors import SurrogateError
 from surrogate.names import OBJECTS  # the rig's 18.5 mm sphere, 18.5 mm cube, 28.65 mm coin
 
-__all__ = ["DESIGN_ID_RULE", "LOG_COLUMNS", "OBJECTS", "ROUND_SEPARATORS", "LogRows", "campaign_round",
-           "check_design_id", "design_id_problem", "read_log_store", "rows_from_table"]
+__all__ = ["ARROW_SCHEMA", "COLUMNS", "COLUMN_NAMES", "Column", "DESIGN_ID_RULE", "KEY_COLUMNS", "LOG_COLUMNS",
+           "LogRows", "OBJECTS", "ROUND_SEPARATORS", "SCHEMA_NAME", "campaign_round", "check_design_id",
+           "design_id_problem", "read_log_store", "rows_from_table"]
 
-#: Column name -> kind (``str``, ``float``, ``int``, ``bool``), in the lab schema's order.
-LOG_COLUMNS: dict[str, str] = {
-    "design_id": "str", "object": "str", "dx_mm": "float", "dy_mm": "float", "tx_deg": "float",
-    "ty_deg": "float", "repeat": "int", "cycle": "int", "vacuum_kPa": "float", "force_N": "float",
-    "failed": "bool", "failure_mode": "str", "rig_id": "str", "timestamp": "str", "plan_id": "str",
-}
+#: The schema's name, stored in every Parquet file's metadata.
+SCHEMA_NAME = "gripforge.grasplog/1"
+
+
+@dataclass(frozen=True)
+class Column:
+    """One column: name, Python kind, Arrow type and meaning."""
+
+    name: str
+    kind: str
+    arrow: pa.DataType
+    description: str
+
+
+#: The columns, in stored order: the one definition the lab (writing, importing) and the surrogate
+#: (reading) share.
+COLUMNS: tuple[Column, ...] = (
+    Column("design_id", "design", pa.string(), "run-folder name of the design in the archive"),
+    Column("object", "object", pa.string(), "sphere | cube | coin"),
+    Column("dx_mm", "float", pa.float64(), "end-effector offset along x from the grasp centre (mm)"),
+    Column("dy_mm", "float", pa.float64(), "end-effector offset along y from the grasp centre (mm)"),
+    Column("tx_deg", "float", pa.float64(), "end-effector rotation about x (deg)"),
+    Column("ty_deg", "float", pa.float64(), "end-effector rotation about y (deg)"),
+    Column("repeat", "int", pa.int64(), "repeat index at this pose (>= 0)"),
+    Column("cycle", "int", pa.int64(), "the gripper's grasp-cycle count at this grasp (>= 0)"),
+    Column("vacuum_kPa", "float", pa.float64(), "gauge vacuum at the gripper (kPa, negative)"),
+    Column("force_N", "float", pa.float64(), "retention force: largest vertical force held (N)"),
+    Column("failed", "bool", pa.bool_(), "the grasp did not hold the object"),
+    Column("failure_mode", "mode", pa.string(), "'' | slip | no_contact | torn | leak | other"),
+    Column("rig_id", "id", pa.string(), "rig or lab backend"),
+    Column("timestamp", "timestamp", pa.string(), "ISO-8601 UTC time of the grasp"),
+    Column("plan_id", "id", pa.string(), "the test plan"),
+)
+COLUMN_NAMES: tuple[str, ...] = tuple(c.name for c in COLUMNS)
+KEY_COLUMNS = ("plan_id", "design_id", "object", "dx_mm", "dy_mm", "tx_deg", "ty_deg", "repeat", "cycle")
+ARROW_SCHEMA = pa.schema([pa.field(c.name, c.arrow, nullable=False) for c in COLUMNS],
+                         metadata={"schema": SCHEMA_NAME})
+
+#: Column name -> storage kind (``str``, ``float``, ``int``, ``bool``), in order: what the reader checks.
+LOG_COLUMNS: dict[str, str] = {c.name: c.kind if c.kind in ("float", "int", "bool") else "str" for c in COLUMNS}
 #: Characters that end the campaign-round prefix of a ``plan_id``.
 ROUND_SEPARATORS = "/:-"
 #: Columns that may hold nulls (read as the empty string).

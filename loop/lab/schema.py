@@ -1,7 +1,7 @@
 """The grasp-log schema ``gripforge.grasplog/1``: one row per grasp.
 
-Columns, in stored order (the names are shared with :mod:`surrogate.schema`;
-``datasets/README.md`` is the user-facing description)::
+Columns, in stored order (defined once, in :mod:`surrogate.schema`, which both the lab and the surrogate
+read; ``datasets/README.md`` is the user-facing description)::
 
     design_id     str    design id = run-folder name in the design archive: letters, digits and . _ -
                          (:func:`surrogate.schema.design_id_problem`; never a path)
@@ -47,51 +47,26 @@ import pyarrow.parquet as pq
 
 from fem.grasp.objects import OBJECT_DIMENSIONS
 from loop.errors import LoopError
-from surrogate.schema import DESIGN_ID_RULE, design_id_problem
+from surrogate.schema import (
+    ARROW_SCHEMA,
+    COLUMN_NAMES,
+    COLUMNS,
+    DESIGN_ID_RULE,
+    KEY_COLUMNS,
+    SCHEMA_NAME,
+    Column,
+    design_id_problem,
+)
 
 __all__ = ["ARROW_SCHEMA", "COLUMNS", "DESIGN_ID_RULE", "FAILURE_MODES", "KEY_COLUMNS", "OBJECTS", "SCHEMA_NAME",
            "BadRow", "Column", "column_problem", "format_timestamp", "read_log_file", "row_key", "rows_to_table",
            "table_bytes", "validate_rows", "write_log"]
-
-SCHEMA_NAME = "gripforge.grasplog/1"
 
 #: The paper's test objects (docs/method.md, section 14), dimensions in mm.
 OBJECTS: dict[str, dict[str, float]] = OBJECT_DIMENSIONS
 #: Failure modes with a fixed meaning; any other lower-case word is accepted as a rig's own mode.
 FAILURE_MODES = ("", "slip", "no_contact", "torn", "leak")
 
-
-@dataclass(frozen=True)
-class Column:
-    """One column: name, Python kind, Arrow type and meaning."""
-
-    name: str
-    kind: str
-    arrow: pa.DataType
-    description: str
-
-
-COLUMNS: tuple[Column, ...] = (
-    Column("design_id", "design", pa.string(), "run-folder name of the design in the archive"),
-    Column("object", "object", pa.string(), "sphere | cube | coin"),
-    Column("dx_mm", "float", pa.float64(), "end-effector offset along x from the grasp centre (mm)"),
-    Column("dy_mm", "float", pa.float64(), "end-effector offset along y from the grasp centre (mm)"),
-    Column("tx_deg", "float", pa.float64(), "end-effector rotation about x (deg)"),
-    Column("ty_deg", "float", pa.float64(), "end-effector rotation about y (deg)"),
-    Column("repeat", "int", pa.int64(), "repeat index at this pose (>= 0)"),
-    Column("cycle", "int", pa.int64(), "the gripper's grasp-cycle count at this grasp (>= 0)"),
-    Column("vacuum_kPa", "float", pa.float64(), "gauge vacuum at the gripper (kPa, negative)"),
-    Column("force_N", "float", pa.float64(), "retention force: largest vertical force held (N)"),
-    Column("failed", "bool", pa.bool_(), "the grasp did not hold the object"),
-    Column("failure_mode", "mode", pa.string(), "'' | slip | no_contact | torn | leak | other"),
-    Column("rig_id", "id", pa.string(), "rig or lab backend"),
-    Column("timestamp", "timestamp", pa.string(), "ISO-8601 UTC time of the grasp"),
-    Column("plan_id", "id", pa.string(), "the test plan"),
-)
-COLUMN_NAMES: tuple[str, ...] = tuple(c.name for c in COLUMNS)
-KEY_COLUMNS = ("plan_id", "design_id", "object", "dx_mm", "dy_mm", "tx_deg", "ty_deg", "repeat", "cycle")
-ARROW_SCHEMA = pa.schema([pa.field(c.name, c.arrow, nullable=False) for c in COLUMNS],
-                         metadata={"schema": SCHEMA_NAME})
 
 #: Ranges (inclusive) and the hint given when a value falls outside.
 LIMITS: dict[str, tuple[float, float, str]] = {
