@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fem.output.io import read_json_object
 from surrogate.errors import SurrogateError
 from surrogate.features import CHANNEL_MODES, FeatureSpec, cascade_occupancy
 from surrogate.resample import CANONICAL_SHAPE, to_canonical
@@ -113,13 +114,7 @@ def _number(result: dict, key: str, where: str) -> float:
 def _read_json(path: Path, where: str) -> dict:
     if not path.is_file():
         raise SurrogateError(f"{where}: no {path.name}; is this a run folder written by gripforge optimize?")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise SurrogateError(f"{where}/{path.name}: not readable JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise SurrogateError(f"{where}/{path.name}: must hold one JSON object")
-    return data
+    return read_json_object(path, f"{where}/{path.name}", SurrogateError)
 
 
 def design_materials(run_dir: Path, npz_names: list[str] | None, n: int, where: str) -> tuple[str, ...]:

@@ -33,7 +33,6 @@ object of each grasp.
 from __future__ import annotations
 
 import functools
-import json
 import math
 import zipfile
 from dataclasses import dataclass
@@ -41,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fem.output.io import read_json_object
 from surrogate.errors import SurrogateError
 
 __all__ = ["RESPONSE_FILE", "RESPONSE_KEYS", "RESPONSE_SCALARS", "RESPONSE_VERSION", "SURFACE_FILE",
@@ -73,12 +73,9 @@ def read_response(run_dir: str | Path) -> dict:
     where = f"design {Path(run_dir).name} ({path})"
     if not path.is_file():
         raise SurrogateError(f"{where}: no {RESPONSE_FILE}, which a model with response features needs; {_FIX}")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise SurrogateError(f"{where}: not readable JSON ({exc}); {_FIX}") from None
-    if not isinstance(data, dict) or data.get("version") != RESPONSE_VERSION:
-        got = data.get("version") if isinstance(data, dict) else None
+    data = read_json_object(path, where, SurrogateError, _FIX)
+    if data.get("version") != RESPONSE_VERSION:
+        got = data.get("version")
         raise SurrogateError(f"{where}: version {got!r}, the surrogate reads version {RESPONSE_VERSION}; {_FIX}")
     bad = [k for k in RESPONSE_KEYS if isinstance(data.get(k), bool) or not isinstance(data.get(k), int | float)
            or not math.isfinite(data[k])]

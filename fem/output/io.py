@@ -50,6 +50,7 @@ __all__ = [
     "read_npz",
     "read_npz_array",
     "read_text",
+    "read_json_object",
     "read_toml",
     "to_jsonable",
 ]
@@ -270,6 +271,22 @@ def read_text(path: PathLike, what: str) -> str:
     except UnicodeDecodeError as exc:
         raise FemError(f"{what} {path} is not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}); "
                        "save it as UTF-8") from None
+
+
+def read_json_object(path: PathLike, what: str, error: type[Exception] = FemError, fix: str = "") -> dict:
+    """The JSON object in ``path``; an unreadable file, invalid JSON or another JSON value is one ``error``.
+
+    The message starts with ``what`` and ends with ``fix`` (what the user should do), so each layer raises its
+    own error type with its own advice through this one reader of the run folders' JSON files.
+    """
+    tail = f"; {fix}" if fix else ""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise error(f"{what}: not readable JSON ({exc}){tail}") from None
+    if not isinstance(data, dict):
+        raise error(f"{what}: must hold one JSON object, got {type(data).__name__}{tail}")
+    return data
 
 
 def read_toml(path: PathLike, what: str) -> dict:

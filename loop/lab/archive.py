@@ -16,16 +16,15 @@ archive may share ``runs/`` with log stores, reports and plans.
 
 from __future__ import annotations
 
-import json
-import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from fem.errors import FemError
+from fem.output.io import read_json_object, read_npz
 from loop.errors import LoopError
 from surrogate.schema import check_design_id, design_id_problem
 
@@ -76,11 +75,8 @@ class ArchivedDesign:
         return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
 
 
-def _read_json(path: Path, what: str) -> Any:
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise LoopError(f"{path}: cannot read the {what} ({exc}); rerun the design or remove the folder") from None
+def _read_json(path: Path, what: str) -> dict:
+    return read_json_object(path, f"{path} ({what})", LoopError, "rerun the design or remove the folder")
 
 
 class DesignArchive:
@@ -150,20 +146,17 @@ def load_run_folder(path: str | Path) -> ArchivedDesign:
         raise LoopError(f"{path}: not a run folder (needs config.json and design.npz); "
                         "give a folder written by gripforge optimize")
     config = _read_json(path / "config.json", "run config")
-    if not isinstance(config, dict) or not isinstance(config.get("scene"), dict):
+    if not isinstance(config.get("scene"), dict):
         raise LoopError(f"{path / 'config.json'}: no 'scene' table; write the run folder with fem.output.run_folder")
     scene_dict = config["scene"]
     try:
-        with np.load(path / "design.npz", allow_pickle=False) as data:
-            arrays = {k: np.array(data[k]) for k in data.files if k in ("material_map", "r", "materials")}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise LoopError(f"{path / 'design.npz'}: not a readable .npz ({exc}); rerun the design or remove the "
-                        "folder") from None
+        arrays = read_npz(path / "design.npz", "design file", fix="rerun the design or remove the folder")
+    except FemError as exc:
+        raise LoopError(str(exc)) from None
     material_map = _material_map(arrays, path)
     metrics = _read_json(path / "result.json", "result") if (path / "result.json").is_file() else {}
     genome = _read_json(path / "genome.json", "genome") if (path / "genome.json").is_file() else None
-    return ArchivedDesign(path.name, path, scene_dict, material_map, metrics if isinstance(metrics, dict) else {},
-                          genome)
+    return ArchivedDesign(path.name, path, scene_dict, material_map, metrics, genome)
 
 
 def _material_map(arrays: dict[str, np.ndarray], path: Path) -> np.ndarray:
