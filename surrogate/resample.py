@@ -1,26 +1,11 @@
-"""Conservative resampling of element fields between structured grids.
+"""The canonical voxel grid of the models, and designs moved onto it.
 
-Designs come from different fidelity levels (grids), the models see one
-canonical voxel grid. Both grids span the same normalised box
-:math:`[0, 1]^d`; an output cell's value is the volume average of the input
-cells it overlaps,
-
-.. math::
-
-    y_{abc} = \\sum_{ijk} W^x_{ai} W^y_{bj} W^z_{ck} \\, x_{ijk}, \\qquad
-    W_{ai} = n_\\text{out} \\, \\bigl| [a/n_\\text{out}, (a+1)/n_\\text{out}] \\cap
-             [i/n_\\text{in}, (i+1)/n_\\text{in}] \\bigr| ,
-
-one overlap matrix per axis. Every row of :math:`W` sums to 1 (averages of
-constants are constants) and every column to :math:`n_\\text{out}/n_\\text{in}`,
-so the mean of the field, a material's volume fraction, is preserved exactly
-(up to rounding) for any pair of resolutions, refinement or coarsening.
-2D designs (``(nx, nz)``) are extrusions along y: their resampled
-``(nx', nz')`` section is repeated along the canonical y axis.
-
-The averaging itself lives in :mod:`fem.fidelity.resample` (the fidelity levels of
-:mod:`fem.fidelity.levels` move designs with it too); this module fixes the canonical
-grid (:func:`overlap_weights` and :func:`resample_cells` are the fem layer's, re-exported).
+Designs come from different fidelity levels (grids); the models see one canonical grid,
+:data:`CANONICAL_SHAPE`. The conservative averaging that moves a field between two grids spanning the same
+box (each output cell the volume average of the input cells it overlaps, so volume fractions are kept exactly)
+is :mod:`fem.fidelity.resample`'s; :func:`overlap_weights` and :func:`resample_cells` are re-exported from it.
+2D designs (``(nx, nz)``) are extrusions along y: their resampled ``(nx', nz')`` section is repeated along the
+canonical y axis (:func:`to_canonical`).
 """
 
 from __future__ import annotations

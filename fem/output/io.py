@@ -87,6 +87,39 @@ def _check_folder(path: Path) -> None:
 
 
 @contextlib.contextmanager
+def _replacing(path: Path, prefix: str, suffix: str) -> Iterator[tuple[int, Path]]:
+    """A temporary file beside ``path`` (its descriptor and path) that replaces ``path`` when the block ends.
+
+    The new file gets the permissions of the file it replaces, or ``0o666 & ~umask`` (``mkstemp`` alone gives
+    0600). On any error the temporary file is removed and ``path`` left as it was; an :class:`OSError` is
+    re-raised naming the destination (a full disk's ENOSPC names no file by itself).
+    """
+    _check_folder(path)
+    try:
+        perm = path.stat().st_mode & 0o7777
+    except FileNotFoundError:
+        perm = 0o666 & ~_umask()
+    try:
+        fd, name = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=suffix)
+    except OSError as exc:  # a read-only or full folder: name it
+        raise _with_path(exc, path.parent) from None
+    tmp = Path(name)
+    try:
+        yield fd, tmp
+        os.chmod(tmp, perm)
+        os.replace(tmp, path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise _with_path(exc, path) from exc
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    _fsync_dir(path.parent)
+
+
+@contextlib.contextmanager
 def atomic_open(path: PathLike, mode: str = "w", encoding: str = "utf-8") -> Iterator[IO[Any]]:
     """Open a temporary file that replaces ``path`` when the block ends without error.
 
@@ -113,17 +146,7 @@ def atomic_open(path: PathLike, mode: str = "w", encoding: str = "utf-8") -> Ite
     if mode not in ("w", "wb"):
         raise FemError(f"atomic_open mode must be 'w' or 'wb', got {mode!r}")
     path = Path(path)
-    _check_folder(path)
-    try:
-        perm = path.stat().st_mode & 0o7777
-    except FileNotFoundError:
-        perm = 0o666 & ~_umask()
-    try:
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as exc:  # a read-only or full folder: name it
-        raise _with_path(exc, path.parent) from None
-    tmp = Path(tmp_name)
-    try:
+    with _replacing(path, f".{path.name}.", ".tmp") as (fd, _tmp):
         if mode == "w":
             fh: IO[Any] = open(fd, "w", encoding=encoding, newline="\n")
         else:
@@ -132,17 +155,6 @@ def atomic_open(path: PathLike, mode: str = "w", encoding: str = "utf-8") -> Ite
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
-        os.chmod(tmp, perm)
-        os.replace(tmp, path)
-    except OSError as exc:  # ENOSPC while writing names no file: name the destination
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise _with_path(exc, path) from exc
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
-    _fsync_dir(path.parent)
 
 
 def atomic_write_with(path: PathLike, write: Callable[[Path], None]) -> Path:
@@ -154,32 +166,11 @@ def atomic_write_with(path: PathLike, write: Callable[[Path], None]) -> Path:
     left as it was.
     """
     path = Path(path)
-    _check_folder(path)
-    try:
-        perm = path.stat().st_mode & 0o7777
-    except FileNotFoundError:
-        perm = 0o666 & ~_umask()
-    try:
-        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
-    except OSError as exc:
-        raise _with_path(exc, path.parent) from None
-    os.close(fd)
-    tmp = Path(name)
-    try:
+    with _replacing(path, f".{path.stem}.", f".tmp{path.suffix}") as (fd, tmp):
+        os.close(fd)
         write(tmp)
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
-        os.chmod(tmp, perm)
-        os.replace(tmp, path)
-    except OSError as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise _with_path(exc, path) from exc
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
-    _fsync_dir(path.parent)
     return path
 
 
