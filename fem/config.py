@@ -154,3 +154,24 @@ class ConfigTable:
             where = f"[{self.where}]" if self.where else "the top level"
             raise self.error(f"{self.prefix}unknown key(s) {unknown} at {where}; valid keys are {sorted(valid)} "
                              "(check the spelling)")
+
+
+def read_table_file(path: Any, table: str, what: str, error: type[GripforgeError] = FemError) -> dict:
+    """The one table ``[table]`` of a TOML file that may hold only it (an optimiser settings file, a lab config).
+
+    A missing, non-UTF-8 or malformed file, another table beside it, or ``table`` that is not a table is one
+    ``error`` naming ``what`` (the option that named the file) and the fix. An absent table reads as empty.
+    """
+    from fem.output.io import read_toml
+
+    try:
+        data = read_toml(path, what)
+    except FemError as exc:
+        raise error(str(exc)) from None
+    extra = sorted(set(data) - {table})
+    if extra:
+        raise error(f"{what} {path}: unknown table(s) {extra}; put the settings in [{table}]")
+    values = data.get(table, {})
+    if not isinstance(values, Mapping):
+        raise error(f"{what} {path}: {table} must be a table ([{table}]), got {values!r}")
+    return dict(values)

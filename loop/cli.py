@@ -65,20 +65,12 @@ def load_settings(path: str | None, overrides: dict, defaults: dict | None = Non
 
     Without a cost anywhere, ``scene`` picks it (:func:`fem.optim.optimize.default_cost`).
     """
+    from fem.config import read_table_file
     from fem.optim.optimize import Settings, default_cost
-    from fem.output.io import read_toml
 
     table: dict = dict(defaults or {})
     if path is not None:
-        p = Path(path)
-        data = read_toml(p, "--settings")
-        extra = sorted(set(data) - {"optimize"})
-        if extra:
-            raise FemError(f"--settings {p}: unknown table(s) {extra}; put the settings in [optimize]")
-        optimize_table = data.get("optimize", {})
-        if not isinstance(optimize_table, dict):
-            raise FemError(f"--settings {p}: optimize must be a table ([optimize])")
-        table.update(optimize_table)
+        table.update(read_table_file(Path(path), "optimize", "--settings"))
     table.update({k: v for k, v in overrides.items() if v is not None})
     if "cost" not in table and scene is not None:
         table["cost"] = default_cost(scene)

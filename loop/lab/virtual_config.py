@@ -17,9 +17,8 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from fem.errors import FemError
+from fem.config import read_table_file
 from fem.grasp import defaults as grasp_defaults
-from fem.output.io import read_toml
 from loop.errors import LoopError
 
 #: Largest value of a float setting: anything above is a unit slip or a typo, not a lab.
@@ -202,17 +201,7 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> VirtualLabC
         p = Path(path)
         if not p.is_file():
             raise LoopError(f"--config {p}: no such file")
-        try:
-            data = read_toml(p, "--config")
-        except FemError as exc:
-            raise LoopError(str(exc)) from None
-        extra = sorted(set(data) - {"virtual_lab"})
-        if extra:
-            raise LoopError(f"--config {p}: unknown table(s) {extra}; put the parameters in [virtual_lab]")
-        table = data.get("virtual_lab", {})
-        if not isinstance(table, dict):
-            raise LoopError(f"--config {p}: virtual_lab must be a table ([virtual_lab]), got {table!r}")
-        values.update(table)
+        values.update(read_table_file(p, "virtual_lab", "--config", LoopError))
     values.update(overrides)
     names = {f.name for f in fields(VirtualLabConfig)}
     unknown = sorted(set(values) - names)
