@@ -39,6 +39,7 @@ import json
 import math
 import time
 import warnings
+import weakref
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -46,7 +47,7 @@ from typing import Any
 from loop.errors import LoopError
 
 __all__ = ["CONNECT_TIMEOUT_S", "full_study_name", "make_sampler", "open_storage", "open_study", "round_study_name",
-           "sampler_seed", "storage_defaults"]
+           "sampler_seed", "storage_defaults", "trial_id"]
 
 #: The longest one connection attempt to a database server may take (s), unless the URL sets ``connect_timeout``.
 CONNECT_TIMEOUT_S = 10
@@ -137,11 +138,15 @@ def _journal_backend() -> type:
         from optuna.storages import JournalFileStorage as Backend
 
     class CheckedBackend(Backend):  # type: ignore[misc, valid-type]
+        def __init__(self, file_path: str, *args: Any, **kwargs: Any) -> None:
+            super().__init__(file_path, *args, **kwargs)
+            self.journal_path = Path(file_path)  # for the message (Optuna keeps its own copy private)
+
         def read_logs(self, log_number_from: int) -> Iterator[dict[str, Any]]:
             try:
                 yield from super().read_logs(log_number_from)
             except ValueError as exc:  # json.JSONDecodeError, or Optuna's 'Invalid log format.'
-                path = Path(self._file_path)
+                path = self.journal_path
                 raise LoopError(f"storage journal {path}: {_journal_fault(path)}; the file is damaged "
                                 f"({type(exc).__name__}): keep a copy (cp {path} {path}.bak), then delete that "
                                 "line, or restore the file from a backup") from None
@@ -269,6 +274,44 @@ def open_study(storage: Any, study_name: str, n_objectives: int, sampler: Any = 
         raise LoopError(f"study {study_name!r} has {len(study.directions)} objective(s), the config {n_objectives}; "
                         "the objectives cannot change within a campaign")
     return study
+
+
+#: Per study object: its study id and the trial ids looked up so far (both fixed once they exist).
+_TRIAL_IDS: weakref.WeakKeyDictionary[Any, tuple[int, dict[int, int]]] = weakref.WeakKeyDictionary()
+
+
+def trial_id(storage: Any, study: Any, number: int) -> int:
+    """The storage's id of trial ``number`` of ``study``, through Optuna's public storage interface.
+
+    A trial's id is what the storage's own calls take (``set_trial_user_attr``, a
+    :class:`~loop.campaign.heartbeat.Heartbeat`, the keys of a
+    :class:`~loop.campaign.heartbeat.StaleWatch`); Optuna keeps it private on ``Trial`` and ``FrozenTrial``.
+    The study's id (``get_study_id_from_name``) is looked up once per study object and each trial's id
+    (``get_trial_id_from_study_id_trial_number``) once per trial: neither changes once it exists, so later
+    calls make no storage round trip.
+
+    Parameters
+    ----------
+    storage : optuna.storages.BaseStorage
+        The storage ``study`` lives in.
+    study : optuna.Study
+    number : int
+        The trial's number within the study (``trial.number``).
+
+    Raises
+    ------
+    KeyError
+        When the storage has no such study or trial (Optuna's own error).
+    """
+    entry = _TRIAL_IDS.get(study)
+    if entry is None:
+        entry = (storage.get_study_id_from_name(study.study_name), {})
+        _TRIAL_IDS[study] = entry
+    study_id, trials = entry
+    tid = trials.get(number)
+    if tid is None:
+        tid = trials[number] = int(storage.get_trial_id_from_study_id_trial_number(study_id, number))
+    return tid
 
 
 def sampler_seed(seed: int, *key: Any) -> int:

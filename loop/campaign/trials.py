@@ -55,7 +55,7 @@ class Trials(CampaignPart):
         cfg = self.campaign.cfg
         study = open_study(self.campaign.storage, round_study_name(cfg.name, k), len(self.campaign.objectives))
         trials = study.get_trials(deepcopy=False)
-        others = any(t.state == trial_states().RUNNING and self.alive(t) for t in trials)
+        others = any(t.state == trial_states().RUNNING and self.alive(study, t) for t in trials)
         key = (k, len(trials), os.getpid() if others else 0)
         study.sampler = make_sampler(cfg.sampler.kind, cfg.sampler.options, sampler_seed(cfg.seed, *key))
         return study
@@ -93,8 +93,14 @@ class Trials(CampaignPart):
                 self.campaign.say(f"  round {k}: seeded its study with {len(past)} earlier trial(s), re-scored by "
                          f"{scorer.label}")
 
-    def alive(self, t: Any) -> bool:
-        """Whether the worker of a RUNNING trial may still be at it."""
+    def trial_id(self, study: Any, number: int) -> int:
+        """The storage's id of trial ``number`` of ``study`` (:func:`loop.campaign.storage.trial_id`)."""
+        from loop.campaign.storage import trial_id
+
+        return trial_id(self.campaign.storage, study, number)
+
+    def alive(self, study: Any, t: Any) -> bool:
+        """Whether the worker of a RUNNING trial ``t`` of ``study`` may still be at it."""
         import psutil
 
         w = t.user_attrs.get("worker")
@@ -104,7 +110,7 @@ class Trials(CampaignPart):
         if w.get("session") == self.campaign.session:
             return True
         if w.get("host") != self.campaign.worker["host"]:  # another machine's worker: its heartbeat
-            return not self.campaign.watch.stale(t._trial_id, t.user_attrs.get("heartbeat"))
+            return not self.campaign.watch.stale(self.trial_id(study, t.number), t.user_attrs.get("heartbeat"))
         if w.get("pid") == os.getpid():
             return False  # an earlier session of this very process
         try:
@@ -112,12 +118,20 @@ class Trials(CampaignPart):
         except (psutil.Error, KeyError, TypeError, ValueError):
             return False
 
-    def fail(self, study: Any, trial_id: int, number: int, reason: str, final: bool, **attrs: Any) -> None:
-        import optuna
+    def fail(self, study: Any, number: int, reason: str, final: bool, **attrs: Any) -> None:
+        """Tell trial ``number`` FAIL with user attributes ``fail_reason``, ``final`` and ``attrs``.
 
-        t = optuna.trial.Trial(study, trial_id)
+        The attributes go through the storage's public ``set_trial_user_attr`` (by the trial's id), so the trial
+        may belong to another process.
+
+        Raises
+        ------
+        RuntimeError or ValueError
+            When the trial was finished meanwhile (Optuna's ``UpdateFinishedTrialError``, or the tell's refusal).
+        """
+        storage, tid = self.campaign.storage, self.trial_id(study, number)
         for key, value in {"fail_reason": reason, "final": final, **attrs}.items():
-            t.set_user_attr(key, value)
+            storage.set_trial_user_attr(tid, key, value)
         study.tell(number, state=trial_states().FAIL)
 
     def requeue(self, k: int, study: Any, frozen: Any) -> None:
@@ -130,7 +144,7 @@ class Trials(CampaignPart):
         n = 0
         with self.campaign.paths.locked():
             for t in study.get_trials(deepcopy=False, states=(TS.RUNNING,)):
-                if self.alive(t):
+                if self.alive(study, t):
                     continue
                 w = t.user_attrs.get("worker") or {}
                 now = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
@@ -144,10 +158,10 @@ class Trials(CampaignPart):
                               f"was running; found at {now}")
                 reason += " and re-asked" if asked else "; never claimed, not re-asked"
                 try:
-                    self.fail(study, t._trial_id, t.number, reason, final=not asked)
+                    self.fail(study, t.number, reason, final=not asked)
                 except (RuntimeError, ValueError):  # finished meanwhile
                     continue
-                self.campaign.watch.forget(t._trial_id)
+                self.campaign.watch.forget(self.trial_id(study, t.number))
                 if asked:
                     self.requeue(k, study, t)
                 n += 1
@@ -200,12 +214,12 @@ class Trials(CampaignPart):
                       and not t.user_attrs.get("surplus")
                       and (t.state != TS.FAIL or t.user_attrs.get("final"))]
             if len(before) >= target:  # another worker asked the last one first
-                self.fail(study, trial._trial_id, trial.number, "surplus: the round had its trials", final=True,
-                           surplus=True)
+                self.fail(study, trial.number, "surplus: the round had its trials", final=True, surplus=True)
                 return
         from loop.campaign.heartbeat import Heartbeat
 
-        with Heartbeat(self.campaign.storage, trial._trial_id, self.campaign.options.heartbeat_s, self.campaign.say):
+        tid = self.trial_id(study, trial.number)
+        with Heartbeat(self.campaign.storage, tid, self.campaign.options.heartbeat_s, self.campaign.say):
             self._run_trial(k, study, scorer, trial)
 
     def _run_trial(self, k: int, study: Any, scorer: Any, trial: Any) -> None:
@@ -220,7 +234,7 @@ class Trials(CampaignPart):
             design = suggest_design(trial, cfg.space)
             twin = self.running_twin(study, trial)
             if twin is not None:
-                self.fail(study, trial._trial_id, trial.number, f"surplus: the same genome as trial {twin}, which "
+                self.fail(study, trial.number, f"surplus: the same genome as trial {twin}, which "
                            "another process is optimising; re-drawn", final=True, surplus=True)
                 from loop.campaign.storage import make_sampler, sampler_seed
 
@@ -240,7 +254,7 @@ class Trials(CampaignPart):
             trial.set_user_attr("to", {"status": outcome.status, "reason": outcome.reason, "reused": outcome.reused,
                                        **outcome.metrics})
             if not outcome.ok:
-                self.fail(study, trial._trial_id, trial.number, f"TO failed: {outcome.reason}", final=True)
+                self.fail(study, trial.number, f"TO failed: {outcome.reason}", final=True)
                 self.campaign.say(f"  trial {trial.number}: {did} TO failed ({outcome.reason})")
                 self._errors = 0
                 return
@@ -261,13 +275,13 @@ class Trials(CampaignPart):
             self.campaign.say(f"  trial {trial.number}: was marked failed by another process meanwhile; its result is "
                               "dropped")
         except KeyboardInterrupt:
-            self.fail(study, trial._trial_id, trial.number, "interrupted (KeyboardInterrupt); re-asked", final=False)
+            self.fail(study, trial.number, "interrupted (KeyboardInterrupt); re-asked", final=False)
             self.requeue(k, study, frozen_trial(study, trial.number))
             raise
         except Exception as exc:  # a design the optimiser or the scorer rejects is a failed trial, not a crash
             self._errors += 1
             message = f"{type(exc).__name__}: {exc}"
-            self.fail(study, trial._trial_id, trial.number, message, final=True)
+            self.fail(study, trial.number, message, final=True)
             self.campaign.say(f"  trial {trial.number}: failed ({message})")
             if self._errors >= MAX_CONSECUTIVE_ERRORS:
                 raise LoopError(f"{cfg.name}: {self._errors} trials in a row raised an error, the last: {message}"

@@ -32,7 +32,7 @@ from loop.campaign.runner import Campaign, run_campaign
 from loop.campaign.secrets import ENV_PASSWORD, ENV_PASSWORD_FILE, redact, resolve_credentials
 from loop.campaign.space import suggest_design
 from loop.campaign.state import CampaignPaths
-from loop.campaign.storage import open_storage, round_study_name
+from loop.campaign.storage import open_storage, round_study_name, trial_id
 from loop.errors import LoopError
 from tests.loop.campaign_helpers import ROOT, write_campaign
 
@@ -159,14 +159,39 @@ def test_retries_stop_at_their_deadline_and_never_for_a_wrong_password():
 
 # --- heartbeats and staleness ------------------------------------------------------------------------------------
 def test_a_heartbeat_beats_while_the_block_runs_and_notices_a_trial_finished_elsewhere():
-    study = optuna.create_study()
+    storage = optuna.storages.InMemoryStorage()
+    study = optuna.create_study(storage=storage)
+    study.ask()  # another trial first, so that the id of the one beaten is not the first id by chance
     trial = study.ask()
-    with Heartbeat(study._storage, trial._trial_id, 0.01) as beat:
-        first = study.get_trials()[0].user_attrs["heartbeat"]["n"]
-        _until(lambda: study.get_trials()[0].user_attrs["heartbeat"]["n"] >= first + 3, 30, "three more beats")
+    with Heartbeat(storage, trial_id(storage, study, trial.number), 0.01) as beat:
+        first = study.get_trials()[1].user_attrs["heartbeat"]["n"]
+        _until(lambda: study.get_trials()[1].user_attrs["heartbeat"]["n"] >= first + 3, 30, "three more beats")
         study.tell(trial, state=TS.FAIL)
         _until(lambda: beat.finished_elsewhere, 30, "the heartbeat to notice the trial finished elsewhere")
     assert first == 1 and beat.count >= 4
+    assert "heartbeat" not in study.get_trials()[0].user_attrs
+
+
+def test_trial_id_names_the_trial_of_its_own_study_and_asks_the_storage_once_per_study_and_trial():
+    storage = RetryingStorage(optuna.storages.InMemoryStorage(), FAST)
+    first, second = (optuna.create_study(storage=storage, study_name=name) for name in ("a", "b"))
+    for _ in range(2):  # interleaved: trial n of one study is not trial n of the other
+        first.ask()
+        second.ask()
+    before = {name: storage.stats.get(name, [0])[0]
+              for name in ("get_study_id_from_name", "get_trial_id_from_study_id_trial_number")}
+    ids = {(study.study_name, n): trial_id(storage, study, n) for study in (second, first) for n in (1, 0)}
+    assert len(set(ids.values())) == 4
+    storage.set_trial_user_attr(ids[("b", 1)], "mark", "here")
+    assert [t.user_attrs.get("mark") for t in second.get_trials()] == [None, "here"]
+    assert all("mark" not in t.user_attrs for t in first.get_trials())
+    calls = storage.storage_calls()
+    assert trial_id(storage, second, 1) == ids[("b", 1)] and storage.storage_calls() == calls  # cached
+    assert storage.stats["get_study_id_from_name"][0] - before["get_study_id_from_name"] == 2  # one per study
+    assert (storage.stats["get_trial_id_from_study_id_trial_number"][0]
+            - before["get_trial_id_from_study_id_trial_number"]) == 4  # one per trial
+    with pytest.raises(KeyError):
+        trial_id(storage, first, 7)
 
 
 def _until(condition, deadline_s: float, what: str) -> None:
