@@ -31,13 +31,14 @@ direction in the gripper frame).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from fem.errors import FemError
 
-__all__ = ["OBJECT_DIMENSIONS", "GraspObject", "approach_height", "make_object", "pose_transform"]
+__all__ = ["OBJECT_DIMENSIONS", "GraspObject", "approach_height", "clearance_test", "make_object", "pose_transform"]
 
 #: The paper's test objects (docs/method.md, section 14), sizes in mm.
 OBJECT_DIMENSIONS: dict[str, dict[str, float]] = {
@@ -151,6 +152,44 @@ def pose_transform(dx_mm: float, dy_mm: float, tx_deg: float, ty_deg: float
     return np.array([-dx_mm, -dy_mm, 0.0]), R.T, R.T @ np.array([0.0, 0.0, 1.0])
 
 
+def clearance_test(obj: GraspObject, points: np.ndarray, centre_xy: np.ndarray, rotation: np.ndarray,
+                   clearance: float) -> Callable[[float], bool]:
+    """The test of the approach search: whether the object at height ``z`` keeps clear of every point.
+
+    Parameters
+    ----------
+    obj : GraspObject
+    points : ndarray, shape (n, 3)
+        Solid points (mm, gripper frame).
+    centre_xy : ndarray, shape (2,)
+        The object's centre ``(x, y)`` (mm).
+    rotation : ndarray, shape (3, 3)
+        The object's orientation ``Q``.
+    clearance : float
+        The distance (mm) the object keeps from every point.
+
+    Returns
+    -------
+    callable
+        ``clear(z)``: ``min_p phi(p) >= clearance`` with the centre at ``(x, y, z)``. Only the points
+        within ``r_b + clearance`` of the centre are evaluated (``r_b`` the bounding radius): every
+        object has ``phi(p) >= |q| - r_b``, so no point further away can fail, and the answer is that
+        of evaluating every point.
+    """
+    cx, cy = float(centre_xy[0]), float(centre_xy[1])
+    reach2 = (obj.bounding_radius_mm + clearance) ** 2
+
+    def clear(z: float) -> bool:
+        centre = np.array([cx, cy, z])
+        close = points[np.sum((points - centre) ** 2, axis=1) < reach2]
+        if close.shape[0] == 0:
+            return True
+        phi, _ = obj.signed_distance(close, centre, rotation)
+        return bool(phi.min() >= clearance)
+
+    return clear
+
+
 def approach_height(obj: GraspObject, points: np.ndarray, centre_xy: np.ndarray, rotation: np.ndarray,
                     lift: np.ndarray, clearance: float, step: float, cap: float = np.inf) -> float:
     """Height (mm, gripper z) of the object's centre when the gripper's approach stops.
@@ -168,18 +207,7 @@ def approach_height(obj: GraspObject, points: np.ndarray, centre_xy: np.ndarray,
     near = points[horiz <= obj.bounding_radius_mm + clearance]
     if near.shape[0] == 0:
         return top
-
-    reach2 = (obj.bounding_radius_mm + clearance) ** 2
-
-    def clear(z: float) -> bool:
-        # only points the bounding sphere brings within the clearance can fail (phi >= |q| - r_b): exact
-        centre = np.array([cx, cy, z])
-        close = near[np.sum((near - centre) ** 2, axis=1) < reach2]
-        if close.shape[0] == 0:
-            return True
-        phi, _ = obj.signed_distance(close, centre, rotation)
-        return bool(phi.min() >= clearance)
-
+    clear = clearance_test(obj, near, centre_xy, rotation, clearance)
     if clear(top):
         return top
     lo = float(near[:, 2].min()) - obj.bounding_radius_mm - clearance - step
