@@ -26,21 +26,20 @@ torch and scikit-learn count). Prints one JSON object (also written to
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from bench_output import report  # beside this script, whose folder Python puts on sys.path
+
 from surrogate.archive import read_designs
 from surrogate.dataset import build_dataset
 from surrogate.models import DeepEnsemble
 from surrogate.parallel import available_workers
 from surrogate.predict import predict_designs
-from surrogate.registry import Registry, code_version
+from surrogate.registry import Registry
 from surrogate.response import RESPONSE_FILE, SURFACE_FILE
 from surrogate.synthetic import write_synthetic_archive, write_synthetic_logs, write_synthetic_responses
 
@@ -107,12 +106,8 @@ def main() -> None:
     result = {
         "predict_designs": args.n_predict, "objects": 3, "pose": "centre", "predict_target_s": 10,
         "synthetic_in_process_s": synthetic, "real_designs": real,
-        "cpu": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-        "load_average_1min": os.getloadavg()[0], "code_version": code_version(),
     }
-    text = json.dumps(result, indent=2)
-    Path(args.out).write_text(text + "\n")
-    print(text)
+    report(result, args.out)
 
 
 if __name__ == "__main__":

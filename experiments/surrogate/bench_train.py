@@ -22,20 +22,18 @@ fit <= 300 s, prediction of 1,000 designs <= 10 s. Usage::
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from bench_output import report  # beside this script, whose folder Python puts on sys.path
 
 from surrogate.archive import read_design
 from surrogate.dataset import query_dataset
 from surrogate.models import DeepEnsemble
 from surrogate.predict import predict_designs
-from surrogate.registry import Registry, code_version
+from surrogate.registry import Registry
 from surrogate.synthetic import synthetic_dataset, write_synthetic_archive
 
 
@@ -76,12 +74,8 @@ def main() -> None:
         "predict_in_memory_s": round(predict_mem_s, 3), "predict_from_run_folders_s": round(predict_runs_s, 3),
         "predict_target_s": 10, "prediction_std_positive": bool(np.all(std > 0)),
         "n_predictions": len(out["predictions"]), "threads": args.threads,
-        "cpu": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-        "load_average_1min": os.getloadavg()[0], "code_version": code_version(),
     }
-    text = json.dumps(result, indent=2)
-    Path(args.out).write_text(text + "\n")
-    print(text)
+    report(result, args.out)
 
 
 if __name__ == "__main__":
