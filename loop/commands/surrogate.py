@@ -74,6 +74,13 @@ def _fmt_metrics(m: dict | None) -> str:
             f"90 % interval covers {100 * m['coverage']['90']:.0f} %")
 
 
+def _print_scores(heading: str, metrics: dict) -> None:
+    """``heading``, then one indented line of scores per model (:func:`_fmt_metrics`)."""
+    print(heading)
+    for name, m in metrics.items():
+        print(f"  {name}: {_fmt_metrics(m)}")
+
+
 def cmd_retrain(args: argparse.Namespace) -> int:
     from surrogate.workflow import retrain
 
@@ -100,9 +107,8 @@ def cmd_retrain(args: argparse.Namespace) -> int:
         _print_json(out)
         return 0
     d = out["dataset"]
-    print(f"data: {d['rows']} grasps of {d['designs']} designs, fingerprint {d['fingerprint'][:12]}")
-    for name, m in out["metrics"].items():
-        print(f"  {name}: {_fmt_metrics(m)}")
+    _print_scores(f"data: {d['rows']} grasps of {d['designs']} designs, fingerprint {d['fingerprint'][:12]}",
+                  out["metrics"])
     state = "promoted to current" if out["promoted"] else f"stored; current stays {out['current_before']}"
     print(f"{out['version']} {state}: {out['reason']}")
     print(f"report: {out['report']}")
@@ -117,9 +123,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         _print_json(out)
         return 0
     d = out["dataset"]
-    print(f"{out['version']} on {d['rows']} grasps of {d['designs']} designs:")
-    for name, m in out["metrics"].items():
-        print(f"  {name}: {_fmt_metrics(m)}")
+    _print_scores(f"{out['version']} on {d['rows']} grasps of {d['designs']} designs:", out["metrics"])
     print(f"report: {out['report']}")
     return 0
 
