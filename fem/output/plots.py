@@ -2,7 +2,10 @@
 
 Figures are drawn on a bare :class:`matplotlib.figure.Figure` with the Agg
 canvas, never through ``pyplot``: no display is needed, no backend is
-switched and no global figure state is left behind.
+switched and no global figure state is left behind. Each plot has a builder
+that returns the figure (:func:`convergence_figure`, :func:`design_slices_figure`:
+what tests and notebooks inspect) and a writer that saves it as a PNG
+(:func:`plot_convergence`, :func:`plot_design_slices`).
 """
 
 from __future__ import annotations
@@ -22,7 +25,8 @@ from matplotlib.figure import Figure
 from fem.errors import FemError
 from fem.output.io import atomic_write_bytes
 
-__all__ = ["CONVERGENCE_METRICS", "material_map", "plot_convergence", "plot_design_slices"]
+__all__ = ["CONVERGENCE_METRICS", "convergence_figure", "design_slices_figure", "material_map", "plot_convergence",
+           "plot_design_slices"]
 
 #: Panels of :func:`plot_convergence`, top to bottom: history key and axis label (strain energy in mJ,
 #: output displacement in mm; the energy loss is in the Darcy model's own units).
@@ -78,15 +82,13 @@ def _find(cols: Mapping[str, list[Any]], key: str) -> str | None:
     return lower.get(key.lower())
 
 
-def plot_convergence(
+def convergence_figure(
     history: Mapping[str, Sequence[float]] | Sequence[Mapping[str, Any]],
-    path: str | os.PathLike[str],
     metrics: Sequence[tuple[str, str]] = CONVERGENCE_METRICS,
     *,
     title: str | None = None,
-    dpi: int = 100,
-) -> Path:
-    """Plot cost, SE, D, EL and change against iteration, one panel each, shared x.
+) -> Figure:
+    """The figure of cost, SE, D, EL and change against iteration, one panel each, shared x.
 
     Parameters
     ----------
@@ -94,22 +96,21 @@ def plot_convergence(
         Columns (``{'cost': [...], ...}``) or rows (as from
         :func:`fem.output.io.read_csv_rows`). The x values are the ``iteration``
         column (or ``iter``, ``it``), else 1, 2, .... Keys match exactly,
-        then case-insensitively; None or empty cells are gaps.
-    path : str or os.PathLike
-        PNG destination.
+        then case-insensitively; None or empty cells are gaps (NaN).
     metrics : sequence of (key, label)
-        Panels to draw; keys missing from ``history`` are left out. Panels
-        whose values are all positive and span over two decades use a log
-        scale (typically ``change``).
+        Panels to draw, top to bottom; keys missing from ``history`` are
+        left out. Panels whose values are all positive and span over two
+        decades use a log scale (typically ``change``).
     title : str, optional
         Figure title.
-    dpi : int, optional
-        Resolution; the figure is 7 inches wide.
 
     Returns
     -------
-    pathlib.Path
-        The path written.
+    matplotlib.figure.Figure
+        One axes per panel (``fig.axes``, top to bottom), each with one line
+        of the metric against iteration, the label as y label and the last
+        finite value in its title; the bottom axes has the x label
+        ``iteration``. 7 inches wide, 1.6 inches per panel plus 0.8.
 
     Raises
     ------
@@ -141,7 +142,39 @@ def plot_convergence(
     axes[-1].set_xlabel("iteration")
     if title:
         fig.suptitle(title)
-    return _save(fig, path, dpi)
+    return fig
+
+
+def plot_convergence(
+    history: Mapping[str, Sequence[float]] | Sequence[Mapping[str, Any]],
+    path: str | os.PathLike[str],
+    metrics: Sequence[tuple[str, str]] = CONVERGENCE_METRICS,
+    *,
+    title: str | None = None,
+    dpi: int = 100,
+) -> Path:
+    """Write :func:`convergence_figure` of ``history`` as a PNG.
+
+    Parameters
+    ----------
+    history, metrics, title
+        As for :func:`convergence_figure`.
+    path : str or os.PathLike
+        PNG destination (written atomically).
+    dpi : int, optional
+        Resolution; the figure is 7 inches wide.
+
+    Returns
+    -------
+    pathlib.Path
+        The path written.
+
+    Raises
+    ------
+    FemError
+        As :func:`convergence_figure`; nothing is written then.
+    """
+    return _save(convergence_figure(history, metrics, title=title), path, dpi)
 
 
 def material_map(fields: Sequence[np.ndarray], threshold: float = 0.5) -> np.ndarray:
@@ -164,25 +197,21 @@ def _slice(field: np.ndarray, dim: int) -> np.ndarray:
     return field if dim == 2 else field[:, field.shape[1] // 2, :]
 
 
-def plot_design_slices(
+def design_slices_figure(
     fields: Mapping[str, np.ndarray],
-    path: str | os.PathLike[str],
     *,
     materials: Sequence[str] | None = None,
     spacing_mm: Sequence[float] | None = None,
     threshold: float = 0.5,
     title: str | None = None,
-    dpi: int = 100,
-) -> Path:
-    """Draw each design field and a material map, x horizontal and z up.
+) -> Figure:
+    """The figure of each design field and a material map, x horizontal and z up.
 
     Parameters
     ----------
     fields : mapping of str to ndarray
         Element fields, all of shape ``(nx, nz)`` (2D, drawn as they are) or
         all ``(nx, ny, nz)`` (3D, drawn at the mid-y slice ``j = ny // 2``).
-    path : str or os.PathLike
-        PNG destination.
     materials : sequence of str, optional
         Fields that are material densities, for the material map; all by
         default.
@@ -193,13 +222,24 @@ def plot_design_slices(
         Density at or below which an element counts as void in the map.
     title : str, optional
         Figure title; by default it names the slice.
-    dpi : int, optional
-        Resolution.
 
     Returns
     -------
-    pathlib.Path
-        The path written.
+    matplotlib.figure.Figure
+        One image axes per field, in the order of ``fields``, then the
+        material map (0 void, ``k`` the ``k``-th of ``materials``), each with
+        a colour bar. Each image holds the (x, z) slice transposed (rows are
+        z) with ``origin='lower'``, so z points up; its extent is the grid in
+        mm (``spacing_mm``) or in elements. A field within [0, 1] has colour
+        limits (0, 1), any other its own minimum and maximum. 3.2 inches per
+        panel wide (at most 18).
+
+    Raises
+    ------
+    FemError
+        For no fields, fields of different shapes or of neither 2 nor 3
+        axes, unknown ``materials``, or a ``spacing_mm`` of the wrong length
+        or with a non-positive entry.
     """
     if not fields:
         raise FemError("plot_design_slices needs at least one field")
@@ -261,4 +301,39 @@ def plot_design_slices(
     if title is None:
         title = "2D design" if dim == 2 else f"mid-y slice j = {shape[1] // 2} of {shape[1]}"
     fig.suptitle(title)
+    return fig
+
+
+def plot_design_slices(
+    fields: Mapping[str, np.ndarray],
+    path: str | os.PathLike[str],
+    *,
+    materials: Sequence[str] | None = None,
+    spacing_mm: Sequence[float] | None = None,
+    threshold: float = 0.5,
+    title: str | None = None,
+    dpi: int = 100,
+) -> Path:
+    """Write :func:`design_slices_figure` of ``fields`` as a PNG.
+
+    Parameters
+    ----------
+    fields, materials, spacing_mm, threshold, title
+        As for :func:`design_slices_figure`.
+    path : str or os.PathLike
+        PNG destination (written atomically).
+    dpi : int, optional
+        Resolution.
+
+    Returns
+    -------
+    pathlib.Path
+        The path written.
+
+    Raises
+    ------
+    FemError
+        As :func:`design_slices_figure`; nothing is written then.
+    """
+    fig = design_slices_figure(fields, materials=materials, spacing_mm=spacing_mm, threshold=threshold, title=title)
     return _save(fig, path, dpi)
