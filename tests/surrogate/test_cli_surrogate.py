@@ -45,6 +45,10 @@ def test_retrain_evaluate_predict_end_to_end(tmp_path, archive, gf, capsys):
     assert set(new["coverage"]) == {"50", "80", "90", "95"} and set(new["per_object"]) == {"sphere", "cube", "coin"}
     assert report["models"][-1]["name"].startswith("paper linear fit")
     assert "| cov 50 % | cov 80 % | cov 90 % | cov 95 % |" in (folder / "report.md").read_text()
+    lines = out.splitlines()  # the text: the data, then one line of scores per model
+    assert lines[0].startswith("data: ") and "grasps of 16 designs, fingerprint " in lines[0]
+    scores = lines[1:1 + len(report["models"])]
+    assert all(ln.startswith("  ") and ": R^2 " in ln and " % interval covers " in ln for ln in scores)
 
     # round 2: only the new logs are given; the registry remembers round 1 and the archive
     rc = gf(["surrogate", "retrain", "--logs", str(archive.logs_r2), "--registry", str(reg), "--params", TINY,
