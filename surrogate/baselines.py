@@ -42,18 +42,13 @@ from scipy.optimize import minimize
 from scipy.stats import norm
 from sklearn.ensemble import GradientBoostingRegressor
 
+from surrogate._fitted import fitted, restored, shared_extras
 from surrogate._trees import FOREST_KEYS, export_forest, predict_forest
 from surrogate.base import SurrogateModel
 from surrogate.errors import SurrogateError
-from surrogate.features import FeatureSpec
 from surrogate.splits import validation_split
 
 __all__ = ["GradientBoostingSurrogate", "PaperLinear"]
-
-
-def _std_floor(y: np.ndarray) -> float:
-    """A positive floor for predicted standard deviations: :math:`10^{-6} \\max(\\mathrm{sd}(y), 10^{-3})`."""
-    return 1e-6 * max(float(np.std(y)), 1e-3)
 
 
 class PaperLinear(SurrogateModel):
@@ -109,10 +104,8 @@ class PaperLinear(SurrogateModel):
         self.coef_ = beta[1:].copy()
         self.resid_std_ = float(np.sqrt(resid @ resid / (A.shape[0] - p)))
         self.cov_unscaled_ = np.linalg.inv(A.T @ A)
-        self.std_floor_ = _std_floor(y)
         self.n_train_ = int(A.shape[0])
-        self.spec_ = dataset.spec
-        return self
+        return fitted(self, dataset, y)
 
     def _predict(self, dataset) -> tuple[np.ndarray, np.ndarray]:
         """OLS mean and predictive standard deviation of every row (any pose)."""
@@ -125,21 +118,19 @@ class PaperLinear(SurrogateModel):
 
     def export_state(self) -> tuple[dict, dict]:
         self._check_fitted()
-        extras = {"intercept": self.intercept_, "resid_std": self.resid_std_, "std_floor": self.std_floor_,
-                  "n_train": self.n_train_, "spec": self.spec_.to_dict()}
+        extras = {"intercept": self.intercept_, "resid_std": self.resid_std_, "n_train": self.n_train_,
+                  **shared_extras(self)}
         return extras, {"feature_index": self.feature_index_, "coef": self.coef_, "cov_unscaled": self.cov_unscaled_}
 
     @classmethod
     def from_state(cls, params: Mapping[str, Any], extras: Mapping[str, Any], arrays: Mapping[str, Any]) -> PaperLinear:
-        m = cls(**params)
+        m = restored(cls, params, extras)
         m.feature_index_ = np.asarray(arrays["feature_index"], dtype=np.int64)
         m.intercept_ = float(extras["intercept"])
         m.coef_ = np.asarray(arrays["coef"], dtype=np.float64)
         m.resid_std_ = float(extras["resid_std"])
         m.cov_unscaled_ = np.asarray(arrays["cov_unscaled"], dtype=np.float64)
-        m.std_floor_ = float(extras["std_floor"])
         m.n_train_ = int(extras["n_train"])
-        m.spec_ = FeatureSpec.from_dict(extras["spec"])
         return m
 
 
@@ -229,10 +220,8 @@ class GradientBoostingSurrogate(SurrogateModel):
         self.forests_ = self._forests(X, y, q)
         self.z_width_ = z_width
         self.scale_ = np.asarray(scale, dtype=np.float64)
-        self.std_floor_ = _std_floor(y)
         self.n_features_in_ = int(X.shape[1])
-        self.spec_ = dataset.spec
-        return self
+        return fitted(self, dataset, y)
 
     def _predict(self, dataset) -> tuple[np.ndarray, np.ndarray]:
         """Mean from the squared-error trees, :math:`\\sigma = \\sqrt{a^2 w^2 + b^2}` from the quantile spread."""
@@ -245,19 +234,16 @@ class GradientBoostingSurrogate(SurrogateModel):
         self._check_fitted()
         arrays = {f"{name}.{k}": v for name, f in self.forests_.items() for k, v in f.items()}
         arrays["scale"] = self.scale_
-        extras = {"z_width": self.z_width_, "std_floor": self.std_floor_, "n_features_in": self.n_features_in_,
-                  "spec": self.spec_.to_dict()}
+        extras = {"z_width": self.z_width_, "n_features_in": self.n_features_in_, **shared_extras(self)}
         return extras, arrays
 
     @classmethod
     def from_state(cls, params: Mapping[str, Any], extras: Mapping[str, Any],
                    arrays: Mapping[str, Any]) -> GradientBoostingSurrogate:
-        m = cls(**params)
+        m = restored(cls, params, extras)
         m.forests_ = {name: {k: np.asarray(arrays[f"{name}.{k}"]) for k in FOREST_KEYS}
                       for name in ("mean", "lo", "hi")}
         m.z_width_ = float(extras["z_width"])
         m.scale_ = np.asarray(arrays["scale"], dtype=np.float64)
-        m.std_floor_ = float(extras["std_floor"])
         m.n_features_in_ = int(extras["n_features_in"])
-        m.spec_ = FeatureSpec.from_dict(extras["spec"])
         return m

@@ -80,6 +80,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from surrogate._fitted import fitted, restored, shared_extras
 from surrogate.base import SurrogateModel
 from surrogate.errors import SurrogateError
 from surrogate.features import FeatureSpec
@@ -322,10 +323,8 @@ class DeepEnsemble(SurrogateModel):
         self.history_ = history
         self.tab_mean_ = tab_mean
         self.tab_scale_ = tab_scale
-        self.std_floor_ = 1e-6 * max(float(np.std(dataset.y)), 1e-3)
         self.n_tabular_ = int(tab.shape[1])
-        self.spec_ = dataset.spec
-        return self
+        return fitted(self, dataset, dataset.y)
 
     def _loss(self, out: tuple[torch.Tensor, ...], targets: tuple[torch.Tensor, ...], rows: torch.Tensor,
               beta: float) -> torch.Tensor:
@@ -437,23 +436,21 @@ class DeepEnsemble(SurrogateModel):
             arrays.update({f"members.{k}.{name}": t.detach().clone() for name, t in state.items()})
         arrays["tab_mean"] = torch.from_numpy(np.asarray(self.tab_mean_, dtype=np.float64))
         arrays["tab_scale"] = torch.from_numpy(np.asarray(self.tab_scale_, dtype=np.float64))
-        extras = {"y_mean": self.y_mean_, "y_scale": self.y_scale_, "std_floor": self.std_floor_,
-                  "fail_moments": list(self.fail_moments_),
+        extras = {"y_mean": self.y_mean_, "y_scale": self.y_scale_, "fail_moments": list(self.fail_moments_),
                   "n_tabular": self.n_tabular_, "n_members": len(self.members_), "history": self.history_,
-                  "spec": self.spec_.to_dict()}
+                  **shared_extras(self)}
         return extras, arrays
 
     @classmethod
     def from_state(cls, params: Mapping[str, Any], extras: Mapping[str, Any],
                    arrays: Mapping[str, Any]) -> DeepEnsemble:
-        m = cls(**params)
+        m = restored(cls, params, extras)
         n = int(extras["n_members"])
         members = [{} for _ in range(n)]
         for key, t in arrays.items():
             if key.startswith("members."):
                 _, k, name = key.split(".", 2)
                 members[int(k)][name] = t
-        m.spec_ = FeatureSpec.from_dict(extras["spec"])
         m.n_tabular_ = int(extras["n_tabular"])
         net = m._net(m.spec_, m.n_tabular_)
         for state in members:  # strict: a state dict that does not fit the architecture fails here
@@ -464,7 +461,6 @@ class DeepEnsemble(SurrogateModel):
         m.tab_scale_ = arrays["tab_scale"].numpy().astype(np.float64)
         m.y_mean_ = float(extras["y_mean"])
         m.y_scale_ = float(extras["y_scale"])
-        m.std_floor_ = float(extras["std_floor"])
         # models saved before the hurdle likelihood are Gaussian, whose moments do not use it
         m.fail_moments_ = [float(v) for v in extras.get("fail_moments", (0.0, 0.0))]
         return m
