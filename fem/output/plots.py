@@ -153,26 +153,11 @@ def plot_convergence(
     title: str | None = None,
     dpi: int = 100,
 ) -> Path:
-    """Write :func:`convergence_figure` of ``history`` as a PNG.
+    """Write :func:`convergence_figure` of ``history`` to the PNG ``path`` (atomically); return the path.
 
-    Parameters
-    ----------
-    history, metrics, title
-        As for :func:`convergence_figure`.
-    path : str or os.PathLike
-        PNG destination (written atomically).
-    dpi : int, optional
-        Resolution; the figure is 7 inches wide.
-
-    Returns
-    -------
-    pathlib.Path
-        The path written.
-
-    Raises
-    ------
-    FemError
-        As :func:`convergence_figure`; nothing is written then.
+    ``dpi`` is the resolution (the figure is 7 inches wide). ``history``, ``metrics``, ``title`` and the
+    :class:`~fem.errors.FemError` raised for an empty or unknown history are those of
+    :func:`convergence_figure`; nothing is written then.
     """
     return _save(convergence_figure(history, metrics, title=title), path, dpi)
 
@@ -314,26 +299,10 @@ def plot_design_slices(
     title: str | None = None,
     dpi: int = 100,
 ) -> Path:
-    """Write :func:`design_slices_figure` of ``fields`` as a PNG.
+    """Write :func:`design_slices_figure` of ``fields`` to the PNG ``path`` (atomically); return the path.
 
-    Parameters
-    ----------
-    fields, materials, spacing_mm, threshold, title
-        As for :func:`design_slices_figure`.
-    path : str or os.PathLike
-        PNG destination (written atomically).
-    dpi : int, optional
-        Resolution.
-
-    Returns
-    -------
-    pathlib.Path
-        The path written.
-
-    Raises
-    ------
-    FemError
-        As :func:`design_slices_figure`; nothing is written then.
+    ``dpi`` is the resolution. The other keywords, and the :class:`~fem.errors.FemError` raised for fields
+    that cannot be drawn, are those of :func:`design_slices_figure`; nothing is written then.
     """
     fig = design_slices_figure(fields, materials=materials, spacing_mm=spacing_mm, threshold=threshold, title=title)
     return _save(fig, path, dpi)

@@ -165,6 +165,9 @@ def write_vti(
 ) -> Path:
     """Write element (cell) and node (point) fields as a VTK ``.vti`` image, atomically.
 
+    2D fields lie in the VTK x-z plane (y extent 0) and every array is written x-fastest; the module docstring
+    gives the axis mapping.
+
     Parameters
     ----------
     path : str or os.PathLike
@@ -186,11 +189,6 @@ def write_vti(
     -------
     pathlib.Path
         The path written.
-
-    Notes
-    -----
-    See the module docstring for the axis mapping (2D fields lie in the VTK
-    x-z plane, y extent 0) and the x-fastest ordering.
     """
     dim = len(spacing_mm)
     if dim not in (2, 3):

@@ -102,6 +102,20 @@ def _best_so_far(points: list[dict], key: str) -> list[dict]:
     return out
 
 
+def _score_kinds(items: list[dict], key: str) -> list[tuple[str, Any, Any, list[dict]]]:
+    """Per kind of score (``prior``, then ``surrogate``): its label, its unit and the items scored by it.
+
+    ``item[key]`` is an item's score record (``kind``, ``label``, ``unit``, ...); label and unit are those of the
+    last item of the kind (None when none has it).
+    """
+    out = []
+    for kind in ("prior", "surrogate"):
+        mine = [it for it in items if (it.get(key) or {}).get("kind") == kind]
+        last = mine[-1][key] if mine else {}
+        out.append((kind, last.get("label"), last.get("unit"), mine))
+    return out
+
+
 def history_series(status: dict) -> dict[str, Any]:
     """The data of :func:`history_figure`: ``panels``, each with ``points`` and ``best_so_far`` lines.
 
@@ -111,14 +125,10 @@ def history_series(status: dict) -> dict[str, Any]:
     objectives = status["objectives"]
     first = objectives[0]
     panels: list[dict] = []
-    for kind in ("prior", "surrogate"):
+    for kind, label, unit, rounds in _score_kinds(status["rounds"], "score_kind"):
         points = []
-        label = unit = None
-        for r in status["rounds"]:
-            sk = r.get("score_kind") or {}
-            if sk.get("kind") != kind:
-                continue
-            label, unit = sk.get("label"), sk.get("unit")
+        for r in rounds:
+            sk = r["score_kind"]
             trials = [t for t in r.get("screening") or [] if _finite((t.get("values") or {}).get(first)) is not None]
             for i, t in enumerate(trials):
                 points.append({"round": r["round"], "x": _spread(r["round"], i, len(trials)), "trial": t["trial"],
@@ -292,15 +302,11 @@ def scorer_series(status: dict) -> dict[str, Any]:
     """
     first = status["objectives"][0]
     groups = []
-    for kind in ("prior", "surrogate"):
+    for kind, label, unit, tested in _score_kinds(status["tested"], "score"):
         pts = []
-        label = unit = None
-        for t in status["tested"]:
-            sc = t.get("score") or {}
-            if sc.get("kind") != kind:
-                continue
-            s, m = _finite((sc.get("values") or {}).get(first)), _finite((t.get("measured") or {}).get(first))
-            label, unit = sc.get("label"), sc.get("unit")
+        for t in tested:
+            s = _finite((t["score"].get("values") or {}).get(first))
+            m = _finite((t.get("measured") or {}).get(first))
             if s is not None and m is not None:
                 pts.append({"design_id": t["design_id"], "round": t["round"], "score": s, "measured_N": m})
         if pts:
