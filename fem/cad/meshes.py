@@ -73,6 +73,32 @@ def check_origin(origin: Sequence[float]) -> np.ndarray:
     return arr
 
 
+def check_placement(h: float | Sequence[float], origin: Sequence[float], mirror_x: bool
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The element edges and origin (mm) of an export, checked, or a :class:`FemError` naming the fix.
+
+    Parameters
+    ----------
+    h : float or sequence of 3 floats
+        Element edge lengths (mm).
+    origin : sequence of 3 floats
+        Coordinates (mm) of voxel corner ``(0, 0, 0)``.
+    mirror_x : bool
+        Whether the mirror image at ``x = 0`` is added, which needs ``origin[0] == 0``.
+
+    Returns
+    -------
+    h, origin : ndarray, shape (3,)
+    """
+    hh, org = spacing(h), check_origin(origin)
+    if mirror_x and org[0] != 0.0:
+        raise FemError(
+            f"mirroring at x = 0 needs the grid to start at the symmetry plane; "
+            f"origin x is {org[0]}, set it to 0"
+        )
+    return hh, org
+
+
 def boxes_to_mesh(
     boxes: np.ndarray,
     h: float | Sequence[float] = 1.0,
@@ -100,14 +126,9 @@ def boxes_to_mesh(
         empty when there are no boxes.
     """
     boxes = np.asarray(boxes, dtype=np.int64).reshape(-1, 6)
-    hh, org = spacing(h), check_origin(origin)
+    hh, org = check_placement(h, origin, mirror_x)
     if np.any(boxes[:, 3:] <= boxes[:, :3]):
         raise FemError("every box needs lo < hi on each axis")
-    if mirror_x and org[0] != 0.0:
-        raise FemError(
-            f"mirroring at x = 0 needs the grid to start at the symmetry plane; "
-            f"origin x is {org[0]}, set it to 0"
-        )
     if len(boxes) == 0:
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
     if mirror_x:  # the half and its mirror image i -> -i, exact in index units

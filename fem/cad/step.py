@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from fem.cad.cuboids import mirror_boxes_x
-from fem.cad.meshes import PALETTE, check_material_name, check_origin, spacing
+from fem.cad.meshes import PALETTE, check_material_name, check_placement
 from fem.errors import FemError
 from fem.output.io import atomic_write_with
 
@@ -136,12 +136,10 @@ def write_step(
         without boxes are left out.
     path : path-like
         Target ``.step`` file, written atomically.
-    h : float or sequence of 3 floats
-        Element edge lengths (mm).
-    origin : sequence of 3 floats
-        Coordinates (mm) of voxel corner ``(0, 0, 0)``.
-    mirror_x : bool
-        Add the mirror image at ``x = 0`` (needs ``origin[0] == 0``).
+    h, origin, mirror_x :
+        The placement, as for the meshes (:func:`fem.cad.meshes.check_placement`): element edge
+        lengths (mm), the coordinates (mm) of voxel corner ``(0, 0, 0)``, and whether to add the
+        mirror image at ``x = 0``.
     colors : sequence of str
         ``#RRGGBB[AA]`` display colours, one per material in order.
 
@@ -160,12 +158,7 @@ def write_step(
     from OCP.TDocStd import TDocStd_Document
     from OCP.XCAFDoc import XCAFDoc_ColorType, XCAFDoc_DocumentTool
 
-    hh, org = spacing(h), check_origin(origin)
-    if mirror_x and org[0] != 0.0:
-        raise FemError(
-            f"mirroring at x = 0 needs the grid to start at the symmetry plane; "
-            f"origin x is {org[0]}, set it to 0"
-        )
+    hh, org = check_placement(h, origin, mirror_x)
     doc = TDocStd_Document(TCollection_ExtendedString("MDTV-XCAF"))
     shape_tool = XCAFDoc_DocumentTool.ShapeTool_s(doc.Main())
     color_tool = XCAFDoc_DocumentTool.ColorTool_s(doc.Main())

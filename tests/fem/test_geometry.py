@@ -25,6 +25,7 @@ from fem.cad import (
     write_step,
     write_stl,
 )
+from fem.cad.meshes import check_placement
 from fem.errors import FemError
 
 NS = {"m": "http://schemas.microsoft.com/3dmanufacturing/core/2015/02"}
@@ -198,6 +199,19 @@ def test_mirrored_mesh_doubles_volume_and_is_symmetric():
     assert len(to_manifold(apart).decompose()) == 2
     with pytest.raises(FemError, match="symmetry plane"):
         occupancy_mesh(occ, 0.5, rng, origin=(1.0, 0.0, 0.0), mirror_x=True)
+
+
+def test_the_placement_check_of_meshes_and_step_files():
+    h, origin = check_placement(0.5, (0.0, 1.0, 2.0), mirror_x=True)
+    np.testing.assert_array_equal(h, [0.5, 0.5, 0.5])
+    np.testing.assert_array_equal(origin, [0.0, 1.0, 2.0])
+    np.testing.assert_array_equal(check_placement((1, 2, 3), (1.0, 0.0, 0.0), mirror_x=False)[0], [1.0, 2.0, 3.0])
+    with pytest.raises(FemError, match="origin x is 1.0, set it to 0"):
+        check_placement(1.0, (1.0, 0.0, 0.0), mirror_x=True)
+    with pytest.raises(FemError, match="element size h"):
+        check_placement(0.0, (0.0, 0.0, 0.0), mirror_x=False)
+    with pytest.raises(FemError, match="origin must be three finite coordinates"):
+        check_placement(1.0, (0.0, np.nan, 0.0), mirror_x=False)
 
 
 def test_mirror_boxes_x():
