@@ -1,11 +1,14 @@
 """What every optimiser behind :func:`fem.optim.optimizers.minimize` shares: the call and result types, and checks.
 
 ``evaluate(x) -> (f0, df0dx, fval, dfdx)`` is the problem, ``callback`` the
-observer, :class:`OptimizeResult` the outcome; the checks validate settings
-and arrays, each raising :class:`fem.errors.FemError` with a message that names
-the setting, the accepted range and the value received. The optimiser modules
-(:mod:`fem.optim.mma`, :mod:`fem.optim.nlopt_mma`) and the dispatcher
-(:mod:`fem.optim.optimizers`) all import from here, so none imports another.
+observer, :class:`OptimizeResult` the outcome and :class:`Optimizer` the base
+of every optimiser (its size, its box and the one call
+:meth:`Optimizer.minimize`); the checks validate settings and arrays, each
+raising :class:`fem.errors.FemError` with a message that names the setting,
+the accepted range and the value received. The optimiser modules
+(:mod:`fem.optim.mma`, :mod:`fem.optim.nlopt_mma`), the dispatcher
+(:mod:`fem.optim.optimizers`) and the design loop (:mod:`fem.optim.optimize`)
+all import from here, so no optimiser module imports another.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -148,3 +151,85 @@ def checked_evaluation(evaluate: Evaluate, x: np.ndarray, m: int | None = None) 
     dfdx = out[3] if m or np.size(out[3]) else np.zeros((0, n))
     dfdx = check_array("evaluate dfdx", dfdx, (m, n))
     return f0, df0dx, fval, dfdx
+
+
+@dataclass(eq=False, repr=False)
+class Optimizer:
+    """The problem every optimiser is built for, and the call that solves it.
+
+    Parameters
+    ----------
+    n : int
+        Number of design variables, >= 1.
+    m : int
+        Number of inequality constraints :math:`f_i(x) \\le 0`, >= 0.
+    xmin, xmax : float or array_like, shape (n,)
+        Box bounds, ``xmin < xmax`` everywhere (stored as float64 arrays of shape ``(n,)``).
+
+    Notes
+    -----
+    An optimiser is a dataclass that adds its settings as keyword-only fields
+    (:meth:`options` lists them), checks them in ``__post_init__`` after this
+    class's checks, and implements :meth:`minimize`.
+    """
+
+    n: int
+    m: int
+    xmin: float | np.ndarray
+    xmax: float | np.ndarray
+
+    def __post_init__(self) -> None:
+        self.n = check_int("n", self.n, low=1)
+        self.m = check_int("m", self.m, low=0)
+        self.xmin = check_vector("xmin", self.xmin, self.n)
+        self.xmax = check_vector("xmax", self.xmax, self.n)
+        if np.any(self.xmax <= self.xmin):
+            j = int(np.argmax(self.xmax <= self.xmin))
+            raise FemError(f"xmax must exceed xmin everywhere; at index {j}: xmin={self.xmin[j]}, "
+                           f"xmax={self.xmax[j]}")
+
+    @classmethod
+    def options(cls) -> tuple[str, ...]:
+        """The names of the optimiser's settings (its keyword-only parameters), in their order."""
+        return tuple(f.name for f in fields(cls) if f.init and f.kw_only)
+
+    def minimize(
+        self,
+        evaluate: Evaluate,
+        x0: np.ndarray,
+        *,
+        max_iter: int,
+        callback: Callback | None = None,
+        first: tuple | None = None,
+    ) -> OptimizeResult:
+        """Minimise from ``x0`` for at most ``max_iter`` iterations.
+
+        Parameters
+        ----------
+        evaluate : callable
+            ``evaluate(x) -> (f0, df0dx, fval, dfdx)``; an exception it raises ends the run and
+            propagates unchanged.
+        x0 : array_like, shape (n,)
+            Start point inside ``[xmin, xmax]``.
+        max_iter : int
+            The most iterations, >= 1 (what an iteration is, each optimiser says).
+        callback : callable, optional
+            ``callback(iteration, x, f0, fval)`` after every new evaluation; a true return value
+            stops the run with status ``"stopped"``.
+        first : tuple, optional
+            The already checked evaluation at ``x0``, which saves one call.
+
+        Returns
+        -------
+        OptimizeResult
+        """
+        raise NotImplementedError
+
+    def _start(self, x0: object, max_iter: object) -> tuple[np.ndarray, int]:
+        """Check the start of :meth:`minimize`: ``max_iter`` and a copy of ``x0`` inside the box."""
+        max_iter = check_int("max_iter", max_iter, low=1)
+        x0 = np.array(x0, dtype=np.float64)
+        if x0.shape != (self.n,) or np.any(x0 < self.xmin) or np.any(x0 > self.xmax):
+            raise FemError(f"x0 must have shape ({self.n},) and lie inside [xmin, xmax]; "
+                           "clip the start point into the box")
+        return x0, max_iter

@@ -56,11 +56,21 @@ and gradient at :math:`x^k` and is convex and separable; it is solved by
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
 from fem.errors import FemError
-from fem.optim.interface import check_array, check_int, check_real, check_vector
+from fem.optim.interface import (
+    Callback,
+    Evaluate,
+    Optimizer,
+    OptimizeResult,
+    check_array,
+    check_real,
+    check_vector,
+    checked_evaluation,
+)
 from fem.optim.mma_subproblem import Subproblem, SubproblemSolution, solve_subproblem
 
 #: The keys of :meth:`MMA.state_dict`.
@@ -71,17 +81,17 @@ _ASYMPTOTE_MIN = 0.01
 _ASYMPTOTE_MAX = 10.0
 
 
-class MMA:
+@dataclass(eq=False, repr=False, kw_only=True)
+class MMA(Optimizer):
     """The method of moving asymptotes, one outer iteration per :meth:`step`.
 
     Parameters
     ----------
-    n : int
-        Number of design variables, >= 1.
-    m : int
-        Number of inequality constraints :math:`f_i(x) \\le 0`, >= 0.
-    xmin, xmax : float or array_like, shape (n,)
-        Box bounds, ``xmin < xmax`` everywhere.
+    n, m, xmin, xmax
+        The problem's size and box (:class:`fem.optim.interface.Optimizer`).
+    xtol : float, optional
+        :meth:`minimize` stops (``"converged"``) when a step changes every variable by less than
+        this; 0 disables. :meth:`step` does not use it.
     move : float, optional
         Move limit as a fraction of the box width ``xmax - xmin``, in (0, 1].
     asyinit : float, optional
@@ -118,50 +128,77 @@ class MMA:
     conservative NLopt variants (:mod:`fem.optim.nlopt_mma`) converge there.
     """
 
-    def __init__(
-        self,
-        n: int,
-        m: int,
-        xmin: float | np.ndarray,
-        xmax: float | np.ndarray,
-        *,
-        move: float = 0.2,
-        asyinit: float = 0.5,
-        asydecr: float = 0.7,
-        asyincr: float = 1.2,
-        raa0: float = 1e-5,
-        albefa: float = 0.1,
-        a0: float = 1.0,
-        a: float | np.ndarray = 0.0,
-        c: float | np.ndarray = 1000.0,
-        d: float | np.ndarray = 1.0,
-        epsimin: float = 1e-7,
-    ) -> None:
-        self.n = check_int("n", n, low=1)
-        self.m = check_int("m", m, low=0)
-        self.xmin = check_vector("xmin", xmin, self.n)
-        self.xmax = check_vector("xmax", xmax, self.n)
-        if np.any(self.xmax <= self.xmin):
-            j = int(np.argmax(self.xmax <= self.xmin))
-            raise FemError(f"xmax must exceed xmin everywhere; at index {j}: xmin={self.xmin[j]}, "
-                           f"xmax={self.xmax[j]}")
-        self.move = check_real("move", move, low=0.0, high=1.0, low_open=True)
-        self.asyinit = check_real("asyinit", asyinit, low=0.0, high=1.0, low_open=True)
-        self.asydecr = check_real("asydecr", asydecr, low=0.0, high=1.0, low_open=True, high_open=True)
-        self.asyincr = check_real("asyincr", asyincr, low=1.0)
-        self.raa0 = check_real("raa0", raa0, low=0.0, low_open=True)
-        self.albefa = check_real("albefa", albefa, low=0.0, high=1.0, low_open=True, high_open=True)
-        self.a0 = check_real("a0", a0, low=0.0, low_open=True)
-        self.a = check_vector("a", a, self.m, low=0.0)
-        self.c = check_vector("c", c, self.m, low=0.0)
-        self.d = check_vector("d", d, self.m, low=0.0)
+    xtol: float = 1e-3
+    move: float = 0.2
+    asyinit: float = 0.5
+    asydecr: float = 0.7
+    asyincr: float = 1.2
+    raa0: float = 1e-5
+    albefa: float = 0.1
+    a0: float = 1.0
+    a: float | np.ndarray = 0.0
+    c: float | np.ndarray = 1000.0
+    d: float | np.ndarray = 1.0
+    epsimin: float = 1e-7
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.xtol = check_real("xtol", self.xtol, low=0.0)
+        self.move = check_real("move", self.move, low=0.0, high=1.0, low_open=True)
+        self.asyinit = check_real("asyinit", self.asyinit, low=0.0, high=1.0, low_open=True)
+        self.asydecr = check_real("asydecr", self.asydecr, low=0.0, high=1.0, low_open=True, high_open=True)
+        self.asyincr = check_real("asyincr", self.asyincr, low=1.0)
+        self.raa0 = check_real("raa0", self.raa0, low=0.0, low_open=True)
+        self.albefa = check_real("albefa", self.albefa, low=0.0, high=1.0, low_open=True, high_open=True)
+        self.a0 = check_real("a0", self.a0, low=0.0, low_open=True)
+        self.a = check_vector("a", self.a, self.m, low=0.0)
+        self.c = check_vector("c", self.c, self.m, low=0.0)
+        self.d = check_vector("d", self.d, self.m, low=0.0)
         if np.any(self.c + self.d <= 0.0):
             raise FemError("c + d must be positive for every constraint; raise c (e.g. 1000) or d (e.g. 1)")
-        self.epsimin = check_real("epsimin", epsimin, low=0.0, high=0.1, low_open=True, high_open=True)
+        self.epsimin = check_real("epsimin", self.epsimin, low=0.0, high=0.1, low_open=True, high_open=True)
         self.iteration = 0
         nan = np.full(self.n, np.nan)
         self.xold1, self.xold2, self.low, self.upp = nan.copy(), nan.copy(), nan.copy(), nan.copy()
         self.last_solution: SubproblemSolution | None = None
+
+    # --- the iterations ----------------------------------------------------------
+    def minimize(
+        self,
+        evaluate: Evaluate,
+        x0: np.ndarray,
+        *,
+        max_iter: int,
+        callback: Callback | None = None,
+        first: tuple | None = None,
+    ) -> OptimizeResult:
+        """Iterate from ``x0``: one :meth:`step` and one evaluation of the new iterate per iteration.
+
+        The run ends ``"converged"`` when a step changes every variable by less than ``xtol``,
+        ``"max_iter"`` after ``max_iter`` iterations, and ``"stopped"`` when
+        ``callback(iteration, x, f0, fval)``, called after every evaluation of a new iterate, returns
+        true; the result is the last iterate. The optimiser's state carries over from earlier steps,
+        so an optimiser restored with :meth:`load_state_dict` continues the run it was saved from.
+        See :meth:`fem.optim.interface.Optimizer.minimize` for the parameters.
+        """
+        x, max_iter = self._start(x0, max_iter)
+        values = checked_evaluation(evaluate, x, self.m) if first is None else first
+        status, reason = "max_iter", f"reached max_iter = {max_iter} iterations"
+        for it in range(1, max_iter + 1):
+            xnew = self.step(x, *values)
+            change = float(np.max(np.abs(xnew - x)))
+            x = xnew
+            values = checked_evaluation(evaluate, x, self.m)
+            if callback is not None and callback(it, x, values[0], values[2]):
+                status, reason = "stopped", f"the callback asked to stop after iteration {it}"
+                break
+            if change < self.xtol:
+                status, reason = "converged", f"max |x_new - x| = {change:.3g} < xtol = {self.xtol:g}"
+                break
+        return OptimizeResult(
+            x=x, f0=values[0], fval=values[2], iterations=it, n_evaluations=it + 1,
+            status=status, reason=reason, method="mma",
+        )
 
     # --- one outer iteration -----------------------------------------------------
     def step(

@@ -17,19 +17,13 @@ interrupted by the callback returns.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import nlopt
 import numpy as np
 
 from fem.errors import FemError
-from fem.optim.interface import (
-    Callback,
-    Evaluate,
-    OptimizeResult,
-    check_int,
-    check_real,
-    check_vector,
-    checked_evaluation,
-)
+from fem.optim.interface import Callback, Evaluate, Optimizer, OptimizeResult, check_int, check_real, checked_evaluation
 
 #: NLopt algorithm per name.
 ALGORITHMS = {"mma": nlopt.LD_MMA, "ccsaq": nlopt.LD_CCSAQ}
@@ -111,15 +105,14 @@ class _Evaluations:
             grad[:, :] = dfdx
 
 
-class NloptCCSA:
+@dataclass(eq=False, repr=False, kw_only=True)
+class NloptCCSA(Optimizer):
     """NLopt's LD_MMA or LD_CCSAQ with this project's settings and result type.
 
     Parameters
     ----------
-    n, m : int
-        Numbers of variables (>= 1) and inequality constraints (>= 0).
-    xmin, xmax : float or array_like, shape (n,)
-        Box bounds, ``xmin < xmax``.
+    n, m, xmin, xmax
+        The problem's size and box (:class:`fem.optim.interface.Optimizer`).
     algorithm : {"mma", "ccsaq"}
         NLopt's LD_MMA or LD_CCSAQ.
     xtol : float
@@ -141,41 +134,29 @@ class NloptCCSA:
         that point it converges; a restart costs the evaluations of one confirming run when the point is optimal.
     """
 
-    def __init__(
-        self,
-        n: int,
-        m: int,
-        xmin: float | np.ndarray,
-        xmax: float | np.ndarray,
-        *,
-        algorithm: str = "mma",
-        xtol: float = 1e-3,
-        xtol_rel: float = 0.0,
-        ftol_rel: float = 0.0,
-        ftol_abs: float = 0.0,
-        inner_maxeval: int = 0,
-        dual_ftol_rel: float = 1e-14,
-        constraint_tol: float = 1e-8,
-        restarts: int = 2,
-    ) -> None:
-        if algorithm not in ALGORITHMS:
-            raise FemError(f"algorithm must be one of {list(ALGORITHMS)}, got {algorithm!r}")
-        self.algorithm = algorithm
-        self.n = check_int("n", n, low=1)
-        self.m = check_int("m", m, low=0)
-        self.xmin = check_vector("xmin", xmin, self.n)
-        self.xmax = check_vector("xmax", xmax, self.n)
-        if np.any(self.xmax <= self.xmin):
-            raise FemError("xmax must exceed xmin everywhere")
-        self.xtol = check_real("xtol", xtol, low=0.0)
-        self.xtol_rel = check_real("xtol_rel", xtol_rel, low=0.0)
-        self.ftol_rel = check_real("ftol_rel", ftol_rel, low=0.0)
-        self.ftol_abs = check_real("ftol_abs", ftol_abs, low=0.0)
-        self.inner_maxeval = check_int("inner_maxeval", inner_maxeval, low=0)
-        self.dual_ftol_rel = check_real("dual_ftol_rel", dual_ftol_rel, low=0.0, high=1.0,
+    algorithm: str = "mma"
+    xtol: float = 1e-3
+    xtol_rel: float = 0.0
+    ftol_rel: float = 0.0
+    ftol_abs: float = 0.0
+    inner_maxeval: int = 0
+    dual_ftol_rel: float = 1e-14
+    constraint_tol: float = 1e-8
+    restarts: int = 2
+
+    def __post_init__(self) -> None:
+        if self.algorithm not in ALGORITHMS:
+            raise FemError(f"algorithm must be one of {list(ALGORITHMS)}, got {self.algorithm!r}")
+        super().__post_init__()
+        self.xtol = check_real("xtol", self.xtol, low=0.0)
+        self.xtol_rel = check_real("xtol_rel", self.xtol_rel, low=0.0)
+        self.ftol_rel = check_real("ftol_rel", self.ftol_rel, low=0.0)
+        self.ftol_abs = check_real("ftol_abs", self.ftol_abs, low=0.0)
+        self.inner_maxeval = check_int("inner_maxeval", self.inner_maxeval, low=0)
+        self.dual_ftol_rel = check_real("dual_ftol_rel", self.dual_ftol_rel, low=0.0, high=1.0,
                                         low_open=True, high_open=True)
-        self.constraint_tol = check_real("constraint_tol", constraint_tol, low=0.0)
-        self.restarts = check_int("restarts", restarts, low=0)
+        self.constraint_tol = check_real("constraint_tol", self.constraint_tol, low=0.0)
+        self.restarts = check_int("restarts", self.restarts, low=0)
 
     def _build(self, evals: _Evaluations, max_iter: int) -> nlopt.opt:
         opt = nlopt.opt(ALGORITHMS[self.algorithm], self.n)
@@ -205,14 +186,11 @@ class NloptCCSA:
     ) -> OptimizeResult:
         """Run NLopt from ``x0`` for at most ``max_iter`` evaluations past the start.
 
-        ``first``, the already checked evaluation at ``x0``, saves one call.
-        ``callback(iteration, x, f0, fval)`` runs after every new evaluation;
-        a true return value stops the run with the best point so far.
+        ``callback(iteration, x, f0, fval)`` runs after every new evaluation (the start's too, as
+        iteration 0, unless ``first`` is given); a true return value stops the run with the best point
+        so far. See :meth:`fem.optim.interface.Optimizer.minimize` for the parameters.
         """
-        max_iter = check_int("max_iter", max_iter, low=1)
-        x0 = np.array(x0, dtype=np.float64)
-        if x0.shape != (self.n,) or np.any(x0 < self.xmin) or np.any(x0 > self.xmax):
-            raise FemError(f"x0 must have shape ({self.n},) and lie inside [xmin, xmax]")
+        x0, max_iter = self._start(x0, max_iter)
         evals = _Evaluations(evaluate, self.m, self.constraint_tol, callback)
         if first is not None:
             evals.seed(x0, first)

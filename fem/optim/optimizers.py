@@ -16,12 +16,16 @@ the objective, its gradient (shape ``(n,)``), the constraint values (shape
     stops when :math:`\max_j |x^{k+1}_j - x^k_j| <` ``xtol`` or after
     ``max_iter`` iterations.
 ``"nlopt_mma"``, ``"nlopt_ccsaq"``
-    NLopt's LD_MMA and LD_CCSAQ (:mod:`fem.optim.nlopt_mma`), the globally
+    NLopt's LD_MMA and LD_CCSAQ (:class:`fem.optim.nlopt_mma.NloptCCSA`), the globally
     convergent, conservative variants: a rejected trial point costs an extra
     evaluation (an inner iteration). Here one iteration is one evaluation
     after the start, inner ones included.
 
-Options (``options`` dict) by method:
+Every method is an :class:`fem.optim.interface.Optimizer` whose
+:meth:`~fem.optim.interface.Optimizer.minimize` runs it; :func:`minimize`
+checks the call, builds the optimiser and runs it, and the design loop
+(:mod:`fem.optim.optimize`) runs the same classes. The options (``options``
+dict) are the optimiser's settings (:meth:`~fem.optim.interface.Optimizer.options`):
 
 - ``"mma"``: ``xtol`` (1e-3) and the :class:`fem.optim.mma.MMA` settings ``move``
   (0.2), ``asyinit`` (0.5), ``asydecr`` (0.7), ``asyincr`` (1.2), ``raa0``
@@ -30,7 +34,7 @@ Options (``options`` dict) by method:
 - ``"nlopt_mma"``, ``"nlopt_ccsaq"``: ``xtol`` (1e-3, absolute, every
   variable), ``xtol_rel`` (0, off), ``ftol_rel`` (0, off), ``ftol_abs`` (0,
   off), ``inner_maxeval`` (0, no cap), ``dual_ftol_rel`` (1e-14; loosen to
-  1e-8 or so for large n), ``constraint_tol`` (1e-8).
+  1e-8 or so for large n), ``constraint_tol`` (1e-8), ``restarts`` (2).
 """
 
 from __future__ import annotations
@@ -44,23 +48,29 @@ from fem.optim.interface import (
     STATUSES,
     Callback,
     Evaluate,
+    Optimizer,
     OptimizeResult,
     check_int,
-    check_real,
     check_vector,
     checked_evaluation,
 )
 from fem.optim.mma import MMA
 
-__all__ = ["METHODS", "STATUSES", "Callback", "Evaluate", "OptimizeResult", "checked_evaluation", "minimize"]
+__all__ = ["METHODS", "STATUSES", "Callback", "Evaluate", "OptimizeResult", "checked_evaluation", "minimize",
+           "optimizer_class"]
 
 METHODS = ("mma", "nlopt_mma", "nlopt_ccsaq")
-MMA_OPTIONS = (
-    "xtol", "move", "asyinit", "asydecr", "asyincr", "raa0", "albefa", "a0", "a", "c", "d", "epsimin",
-)
-NLOPT_OPTIONS = (
-    "xtol", "xtol_rel", "ftol_rel", "ftol_abs", "inner_maxeval", "dual_ftol_rel", "constraint_tol",
-)
+
+
+def optimizer_class(method: str) -> type[Optimizer]:
+    """The :class:`fem.optim.interface.Optimizer` behind ``method`` (NLopt is imported only when asked for)."""
+    if method not in METHODS:
+        raise FemError(f"method must be one of {list(METHODS)}, got {method!r}")
+    if method == "mma":
+        return MMA
+    from fem.optim.nlopt_mma import NloptCCSA
+
+    return NloptCCSA
 
 
 def minimize(
@@ -99,14 +109,13 @@ def minimize(
     -------
     OptimizeResult
     """
-    if method not in METHODS:
-        raise FemError(f"method must be one of {list(METHODS)}, got {method!r}")
+    cls = optimizer_class(method)
     max_iter = check_int("max_iter", max_iter, low=1)
     options = dict(options or {})
-    valid = MMA_OPTIONS if method == "mma" else NLOPT_OPTIONS
+    valid = [name for name in cls.options() if name != "algorithm"]  # the method names the algorithm
     unknown = sorted(set(options) - set(valid))
     if unknown:
-        raise FemError(f"unknown option(s) {unknown} for method {method!r}; valid options: {list(valid)}")
+        raise FemError(f"unknown option(s) {unknown} for method {method!r}; valid options: {valid}")
     x0 = np.asarray(x0, dtype=np.float64)
     if x0.ndim != 1 or x0.size == 0:
         raise FemError(f"x0 must be a non-empty 1-D array, got shape {x0.shape}")
@@ -115,42 +124,7 @@ def minimize(
     if np.any(x0 < lo) or np.any(x0 > hi):
         raise FemError("x0 must lie inside [xmin, xmax]; clip the start point into the box")
     first = checked_evaluation(evaluate, x0)
-    m = first[2].shape[0]
-    if method == "mma":
-        return _minimize_mma(evaluate, x0, lo, hi, first, m, max_iter, options, callback)
-    from fem.optim.nlopt_mma import NloptCCSA  # NLopt is imported only when used
-
-    opt = NloptCCSA(n, m, lo, hi, algorithm=method.removeprefix("nlopt_"), **options)
+    if method != "mma":
+        options["algorithm"] = method.removeprefix("nlopt_")
+    opt = cls(n, first[2].shape[0], lo, hi, **options)
     return opt.minimize(evaluate, x0, max_iter=max_iter, callback=callback, first=first)
-
-
-def _minimize_mma(
-    evaluate: Evaluate,
-    x: np.ndarray,
-    lo: np.ndarray,
-    hi: np.ndarray,
-    first: tuple,
-    m: int,
-    max_iter: int,
-    options: dict,
-    callback: Callback | None,
-) -> OptimizeResult:
-    xtol = check_real("xtol", options.pop("xtol", 1e-3), low=0.0)
-    mma = MMA(x.shape[0], m, lo, hi, **options)
-    values = first
-    status, reason = "max_iter", f"reached max_iter = {max_iter} iterations"
-    for it in range(1, max_iter + 1):
-        xnew = mma.step(x, *values)
-        change = float(np.max(np.abs(xnew - x)))
-        x = xnew
-        values = checked_evaluation(evaluate, x, m)
-        if callback is not None and callback(it, x, values[0], values[2]):
-            status, reason = "stopped", f"the callback asked to stop after iteration {it}"
-            break
-        if change < xtol:
-            status, reason = "converged", f"max |x_new - x| = {change:.3g} < xtol = {xtol:g}"
-            break
-    return OptimizeResult(
-        x=x, f0=values[0], fval=values[2], iterations=it, n_evaluations=it + 1,
-        status=status, reason=reason, method="mma",
-    )
