@@ -1,20 +1,26 @@
-"""The topology-optimisation loop: analysis, cost, volume constraints, MMA.
+"""The topology-optimisation loop: analysis, cost, volume constraints, MMA or NLopt.
 
 ``optimize(scene, x0, settings)`` iterates
 
 1. the analysis of :mod:`fem.analysis` (Darcy solve, elastic solve, adjoints);
 2. the cost of :mod:`fem.physics.costs` and its gradient, scaled by
-   ``1 / max(sum |term_0|, |cost_k|)`` (the initial size of its terms, or the
-   current cost once it has grown past it: a cost such as ``-delta / SE`` can
-   grow by orders of magnitude, and unscaled it would drown the volume
-   constraints in MMA's subproblem);
+   ``1 / max(sum |term_0|, |cost_k|)`` (the initial size of its terms, or, for
+   the own MMA, the current cost once it has grown past it: a cost such as
+   ``-delta / SE`` can grow by orders of magnitude, and unscaled it would drown
+   the volume constraints in MMA's subproblem; NLopt's CCSA compares costs
+   across evaluations, so its scale stays the initial one);
 3. one volume constraint per material variable, ``mean(r_k) / limit_k - 1 <= 0``;
-4. one MMA step (:mod:`fem.optim.mma`) inside the move limit,
+4. one step of the optimiser (``Settings.optimizer``): the own MMA
+   (:mod:`fem.optim.mma`) inside the move limit, or NLopt's CCSA
+   (:mod:`fem.optim.nlopt_mma`), whose inner iterations (rejected trial points)
+   are iterations here, one analysis each,
 
 until it converges (status ``converged``): the largest design change falls
-below ``change_tol``, or the cost has settled, every cost of the last
-``cost_window`` iterations within ``cost_tol`` (relative) of the last one, with
-the volume constraints met; or until a stopping rule fires:
+below ``change_tol`` (the own MMA; NLopt stops itself when every variable
+changes by less than ``1e-2 * change_tol`` or the cost by less than 1e-6,
+relative), or the cost has settled, every cost of the last ``cost_window``
+iterations within ``cost_tol`` (relative) of the last one, with the volume
+constraints met; or until a stopping rule fires:
 
 * ``max_iter``: the iteration cap;
 * ``stalled``: the best cost improved by less than ``stall_rel`` (relative)
@@ -26,10 +32,18 @@ the volume constraints met; or until a stopping rule fires:
   its start (the paper's "failed to converge and returned the initial
   topology").
 
+Both optimisers run through the same bookkeeping (:class:`_Run`): every
+analysis the optimiser asks for is checked for failure, and once it asks for
+the next design the iteration gets its history row, its progress line, the
+stopping rules and, every ``checkpoint_every`` iterations, a checkpoint; the
+optimiser's step is the only difference. The design returned is analysed and
+checked once more (:func:`_finish`).
+
 With ``out_dir`` the loop writes a checkpoint every ``checkpoint_every``
 iterations (atomically); calling ``optimize`` again on the same folder with
 the same scene and settings resumes from it and ends with the same design as
-an uninterrupted run (for the own MMA: NLopt drives its own loop and restarts).
+an uninterrupted run (for the own MMA: NLopt keeps its state to itself, so an
+NLopt run writes no checkpoint and starts over).
 A run that stopped at its iteration cap continues when called again with a
 larger ``max_iter`` (``gripforge optimize ... --max-iter N`` on the same
 folder), to the design an uninterrupted run with that cap ends with.
@@ -48,6 +62,7 @@ import numpy as np
 
 from fem.analysis import Evaluation, Model
 from fem.errors import FemError
+from fem.optim.interface import Optimizer
 from fem.optim.mma import MMA
 from fem.output.io import atomic_save_npz, read_npz
 from fem.output.progress import Progress
@@ -182,7 +197,7 @@ class Design:
     status, reason : str
         One of :data:`STATUSES`, and why.
     iterations : int
-        MMA iterations done.
+        Iterations done (one analysis each, NLopt's inner iterations included).
     seconds : float
         Wall time, including earlier sessions of a resumed run.
     cost : CostFunction
@@ -190,7 +205,9 @@ class Design:
     cost_value, initial_cost : float
         Final and initial cost.
     history : list of dict
-        One row per iteration (cost, SE, D, EL, change, volume fractions, seconds).
+        One row per iteration: the design it analysed (cost, SE, D, EL, volume fractions, largest
+        constraint), ``change``, the largest change from that design to the next one the optimiser
+        analysed (for MMA its step), and ``seconds``, the wall time of the iteration.
     already_finished : bool
         True when ``out_dir`` held a finished run's checkpoint, so no iteration was done.
     """
@@ -357,20 +374,20 @@ def optimize(
     """Optimise a design from ``x0`` (shape ``(m, nel)`` or ``(m, *grid.shape)``).
 
     Bad settings or a bad initial design fail with :class:`FemError` before any solve.
-    With ``out_dir`` (created if missing), checkpoints go to ``out_dir/checkpoint.npz``
-    and a matching checkpoint there is resumed; a finished run is not iterated again.
+    With ``out_dir`` (created if missing), checkpoints of the own MMA go to ``out_dir/checkpoint.npz``
+    and a matching checkpoint there is resumed; a finished run is not iterated again. An NLopt run
+    writes no checkpoint and starts over.
     """
     settings = settings or Settings()
     model = model or Model(scene)
     x0 = model.check_design(x0, "initial design")
     loop = _Loop(scene, x0, settings, model)
-    if settings.optimizer != "mma":
-        return _optimize_nlopt(loop, progress)
     fingerprint = run_fingerprint(scene, settings, x0)
     ckpt = None
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
-        ckpt = Path(out_dir) / "checkpoint.npz"
+        if settings.optimizer == "mma":
+            ckpt = Path(out_dir) / "checkpoint.npz"
     resumed = ckpt is not None and ckpt.is_file() and loop.load(ckpt, fingerprint)
     already_finished = resumed and loop.finished is not None
     t_start = time.perf_counter()
@@ -381,15 +398,14 @@ def optimize(
             return Design(x=x0, evaluation=exc.evaluation, status="failed", reason=exc.reason, iterations=0,
                           seconds=time.perf_counter() - t_start, cost=loop.cost, cost_value=float("nan"),
                           initial_cost=float("nan"))
-    status, reason = loop.finished or ("max_iter", f"reached the iteration cap of {settings.max_iter}")
     bar = progress if isinstance(progress, Progress) else Progress(settings.max_iter, enabled=bool(progress))
     try:
         if loop.finished is None:
-            status, reason = _iterate(loop, settings, bar, ckpt, fingerprint, t_start)
-            if ckpt is not None:
-                loop.save(ckpt, fingerprint, loop.seconds_before + time.perf_counter() - t_start, (status, reason))
-        design = _finish(loop, loop.x, status, reason, loop.iteration, None if already_finished else bar,
-                         loop.seconds_before + time.perf_counter() - t_start)
+            x, status, reason, analysed = _Run(loop, bar, ckpt, fingerprint, t_start).iterate()
+        else:
+            (status, reason), x, analysed = loop.finished, loop.x, None
+        design = _finish(loop, x, status, reason, loop.iteration, None if already_finished else bar,
+                         loop.seconds_before + time.perf_counter() - t_start, analysed)
     finally:
         if not isinstance(progress, Progress):
             bar.close()
@@ -397,19 +413,22 @@ def optimize(
 
 
 def _finish(loop: _Loop, x: np.ndarray, status: str, reason: str, iterations: int, bar: Progress | None,
-            seconds: float) -> Design:
-    """The one final step of every optimiser: analyse ``x`` and decide its status.
+            seconds: float, analysed: tuple[Evaluation, float] | None = None) -> Design:
+    """The one final step of every optimiser: analyse ``x`` (unless ``analysed`` holds it) and decide its status.
 
     A run ends ``failed`` (whatever its optimiser said) when the cost of ``x`` cannot be computed (an
     overflowing penalty: reported, not raised), when ``x`` is no better than the start, or when the final
     analysis misses its tolerance. ``bar`` (None: a finished run resumed, nothing new to show) gets the final
     line: the iteration lines show the design each step started from, this is the design the steps ended with.
     """
-    try:
-        ev, value, _ = loop.evaluate(x)
-    except FemError as exc:
-        ev, value = loop.model.evaluate(x, gradients=()), float("nan")
-        status, reason = "failed", (reason if status == "failed" else f"final cost: {exc}")
+    if analysed is not None:
+        ev, value = analysed
+    else:
+        try:
+            ev, value, _ = loop.evaluate(x)
+        except FemError as exc:
+            ev, value = loop.model.evaluate(x, gradients=()), float("nan")
+            status, reason = "failed", (reason if status == "failed" else f"final cost: {exc}")
     if bar is not None:
         bar.final(iterations, cost=value, SE=ev.strain_energy_mJ, D=ev.output_displacement_mm, EL=ev.energy_loss)
     if status != "failed" and not value < loop.initial_cost:
@@ -421,46 +440,137 @@ def _finish(loop: _Loop, x: np.ndarray, status: str, reason: str, iterations: in
                   cost=loop.cost, cost_value=value, initial_cost=loop.initial_cost, history=loop.history)
 
 
-def _iterate(loop: _Loop, settings: Settings, bar: Progress, ckpt: Path | None, fingerprint: str,
-             t_start: float) -> tuple[str, str]:
-    """The MMA iterations; returns the status and reason they end with."""
-    while loop.iteration < settings.max_iter:
-        t_it = time.perf_counter()
+class _HaltError(Exception):
+    """Ends a run inside the optimiser's ``evaluate``, at the design it was asked to analyse (``_Loop.x``).
+
+    ``reason`` says why an analysis failed; None means the run had already stopped and the design it stopped
+    at cannot be analysed, which :func:`_finish`, analysing it again, reports.
+    """
+
+    def __init__(self, reason: str | None) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+class _Run:
+    """The bookkeeping of one session of iterations, the same for every optimiser.
+
+    The optimiser drives the run (:meth:`fem.optim.interface.Optimizer.minimize`); :meth:`evaluate` is
+    the problem it sees and :meth:`callback` stops it. Every analysis it asks for is checked: a failed
+    solve, a cost that cannot be computed or a value that is not finite ends the run ``failed`` (raised
+    as :class:`_HaltError` through the optimiser, never past :meth:`iterate`). When it asks for the next
+    design, the iteration of the design analysed before is complete: it gets its history row (its
+    ``change`` is the distance to the design asked for), its progress line, the stopping rules and the
+    iteration cap, and a checkpoint every ``checkpoint_every`` iterations and when a rule fires (taken
+    before the next analysis, so that a resumed run repeats it exactly). Once a rule has fired, the
+    design asked for is analysed once more, as the final design of the own MMA (its last iterate), and
+    the callback stops the optimiser. For MMA this is, analysis for analysis, the loop "analyse, step,
+    record, check" of Svanberg's papers.
+    """
+
+    def __init__(self, loop: _Loop, bar: Progress, ckpt: Path | None, fingerprint: str, t_start: float) -> None:
+        self.loop, self.bar, self.ckpt, self.fingerprint, self.t_start = loop, bar, ckpt, fingerprint, t_start
+        self.own_mma = loop.settings.optimizer == "mma"
+        self.stop: tuple[str, str] | None = None
+        #: the design analysed last, its analysis, cost, constraint values and the time its iteration began
+        self.previous: tuple[np.ndarray, Evaluation, float, np.ndarray, float] | None = None
+
+    def optimizer(self) -> Optimizer:
+        """The optimiser of the settings: the loop's MMA (its state is checkpointed) or NLopt's CCSA."""
+        loop, s = self.loop, self.loop.settings
+        if self.own_mma:
+            return loop.mma
+        from fem.optim.nlopt_mma import NloptCCSA  # NLopt is imported only when used
+
+        return NloptCCSA(loop.x.size, loop.m, 0.0, 1.0, algorithm=s.optimizer.removeprefix("nlopt_"),
+                         xtol=1e-2 * s.change_tol, ftol_rel=1e-6, inner_maxeval=s.inner_maxeval,
+                         dual_ftol_rel=s.dual_ftol_rel)
+
+    def iterate(self) -> tuple[np.ndarray, str, str, tuple[Evaluation, float] | None]:
+        """Run the optimiser to the end; the design it ends with, status, reason and the design's analysis if done."""
+        loop, s = self.loop, self.loop.settings
+        if loop.iteration >= s.max_iter:  # a checkpoint written at the cap before its run could record it
+            self.stop = ("max_iter", f"reached the iteration cap of {s.max_iter}")
+            self._save(self.stop)
+            return loop.x, *self.stop, None
         try:
-            ev, value, grad = loop.evaluate(loop.x)
+            result = self.optimizer().minimize(self.evaluate, loop.x.ravel(), max_iter=s.max_iter - loop.iteration,
+                                               callback=self.callback)
+        except _HaltError as exc:
+            if exc.reason is None:
+                return loop.x, *self.stop, None
+            self._save(("failed", exc.reason))
+            return loop.x, "failed", exc.reason, None
+        if self.stop is None:  # the optimiser ended by its own rule (NLopt's tolerances, or its failure)
+            self.stop = (result.status if result.status in STATUSES else "failed", result.reason)
+            self._save(self.stop)
+        x = result.x.reshape(loop.x.shape)
+        last = self.previous
+        analysed = (last[1], last[2]) if last is not None and last[0].tobytes() == x.tobytes() else None
+        return x, *self.stop, analysed
+
+    def evaluate(self, xf: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """The optimiser's problem at ``xf``: close the last iteration, analyse, check, scale."""
+        loop = self.loop
+        loop.x = x = np.array(xf, dtype=float).reshape(loop.x.shape)
+        if self.previous is not None and self.stop is None:
+            self.stop = self._record(x)
+        t = time.perf_counter()
+        where = f"iteration {loop.iteration}"
+        try:
+            ev, value, grad = loop.evaluate(x)
         except FemError as exc:  # e.g. an exponential penalty that overflows
-            return "failed", f"iteration {loop.iteration}: {exc}"
-        if not ev.converged:
-            return "failed", f"iteration {loop.iteration}: {ev.reason}"
-        if not (np.isfinite(value) and np.all(np.isfinite(grad))):
-            return "failed", f"iteration {loop.iteration}: the cost or its gradient is not finite"
+            raise _HaltError(None if self.stop else f"{where}: {exc}") from None
+        finite = bool(np.isfinite(value) and np.all(np.isfinite(grad)))
+        if self.stop is None and not ev.converged:
+            raise _HaltError(f"{where}: {ev.reason}")
+        if not finite:
+            raise _HaltError(None if self.stop else f"{where}: the cost or its gradient is not finite")
         fval, dfdx = loop.constraints(ev)
-        scale = min(loop.scale, 1.0 / max(abs(value), 1e-300))  # keeps the cost O(1) against the volume
-        x_new = loop.mma.step(loop.x.ravel(), value * scale, grad.ravel() * scale, fval, dfdx)
-        x_new = x_new.reshape(loop.x.shape)
-        change = float(np.abs(x_new - loop.x).max())
-        row = {"iteration": loop.iteration, "cost": value, "SE": ev.strain_energy_mJ,
-               "D": ev.output_displacement_mm, "EL": ev.energy_loss, "change": change,
-               **{f"vol{k + 1}": float(v) for k, v in enumerate(ev.volume_fractions)},
-               "max_constraint": float(fval.max()), "seconds": time.perf_counter() - t_it}
-        loop.history.append(row)
-        loop.x = x_new
+        self.previous = (x, ev, value, fval, t)
+        # the own MMA keeps the cost O(1) against the volume; NLopt compares costs across evaluations
+        scale = min(loop.scale, 1.0 / max(abs(value), 1e-300)) if self.own_mma else loop.scale
+        return value * scale, grad.ravel() * scale, fval, dfdx
+
+    def callback(self, iteration: int, x: np.ndarray, f0: float, fval: np.ndarray) -> bool:
+        """Stop the optimiser once a stopping rule has fired (the optimiser's iteration count is not used)."""
+        return self.stop is not None
+
+    def _record(self, x_next: np.ndarray) -> tuple[str, str] | None:
+        """The iteration of the design analysed last is done: history row, progress, stopping rules, checkpoint."""
+        loop, s = self.loop, self.loop.settings
+        x, ev, value, fval, t = self.previous
+        change = float(np.abs(x_next - x).max())
+        loop.history.append({
+            "iteration": loop.iteration, "cost": value, "SE": ev.strain_energy_mJ, "D": ev.output_displacement_mm,
+            "EL": ev.energy_loss, "change": change,
+            **{f"vol{k + 1}": float(v) for k, v in enumerate(ev.volume_fractions)},
+            "max_constraint": float(fval.max()), "seconds": time.perf_counter() - t,
+        })
         loop.iteration += 1
-        bar.update(loop.iteration, cost=value, SE=ev.strain_energy_mJ, D=ev.output_displacement_mm,
-                   EL=ev.energy_loss, change=change)
-        stop = _stopping_rule(loop.history, settings, loop.initial_cost, 1.0 / loop.scale)
-        if ckpt is not None and loop.iteration % settings.checkpoint_every == 0:
-            loop.save(ckpt, fingerprint, loop.seconds_before + time.perf_counter() - t_start, stop)
-        if stop is not None:
-            return stop
-    return "max_iter", f"reached the iteration cap of {settings.max_iter}"
+        self.bar.update(loop.iteration, cost=value, SE=ev.strain_energy_mJ, D=ev.output_displacement_mm,
+                        EL=ev.energy_loss, change=change)
+        stop = _stopping_rule(loop.history, s, loop.initial_cost, 1.0 / loop.scale, change_rule=self.own_mma)
+        if stop is None and loop.iteration >= s.max_iter:
+            stop = ("max_iter", f"reached the iteration cap of {s.max_iter}")
+        if stop is not None or loop.iteration % s.checkpoint_every == 0:
+            self._save(stop)
+        return stop
+
+    def _save(self, finished: tuple[str, str] | None) -> None:
+        if self.ckpt is not None:
+            self.loop.save(self.ckpt, self.fingerprint,
+                           self.loop.seconds_before + time.perf_counter() - self.t_start, finished)
 
 
-def _stopping_rule(history: list[dict], s: Settings, initial_cost: float, magnitude: float
-                   ) -> tuple[str, str] | None:
-    """The first rule that fires after the last iteration, or None (``magnitude``: the cost's initial size)."""
+def _stopping_rule(history: list[dict], s: Settings, initial_cost: float, magnitude: float, *,
+                   change_rule: bool = True) -> tuple[str, str] | None:
+    """The first rule that fires after the last iteration, or None (``magnitude``: the cost's initial size).
+
+    ``change_rule=False`` leaves out the design-change rule (NLopt applies its own, on its steps).
+    """
     last = history[-1]
-    if last["change"] < s.change_tol and last["max_constraint"] <= 1e-3:
+    if change_rule and last["change"] < s.change_tol and last["max_constraint"] <= 1e-3:
         return "converged", f"design change {last['change']:.2e} below {s.change_tol:g}"
     costs = np.array([h["cost"] for h in history])
     if len(costs) >= s.cost_window and last["max_constraint"] <= 1e-3:
@@ -480,60 +590,3 @@ def _stopping_rule(history: list[dict], s: Settings, initial_cost: float, magnit
             return "stalled", (f"the best cost improved by less than {s.stall_rel:g} (relative) "
                                f"in {s.stall_window} iterations")
     return None
-
-
-def _optimize_nlopt(loop: _Loop, progress: bool | Progress) -> Design:
-    """NLopt's CCSA variants drive their own loop (no checkpoints).
-
-    NLopt's stopping rule is its own: an absolute step below ``1e-2 * change_tol``
-    or a relative cost change below 1e-6 (its first, cautious steps are small, so
-    ``change_tol`` itself would stop it at once).
-    """
-    from fem.optim.optimizers import minimize
-
-    s = loop.settings
-    t0 = time.perf_counter()
-    try:
-        _start_cost(loop)
-    except _AnalysisFailedError as exc:
-        return Design(x=loop.x0, evaluation=exc.evaluation, status="failed", reason=exc.reason, iterations=0,
-                      seconds=time.perf_counter() - t0, cost=loop.cost, cost_value=float("nan"),
-                      initial_cost=float("nan"))
-    shape = loop.x.shape
-    clock = {"t": t0}
-    last_good = {"x": loop.x0}  # the last design whose cost could be computed
-
-    def evaluate(xf: np.ndarray):
-        ev, value, grad = loop.evaluate(xf.reshape(shape))
-        last_good["x"] = xf.reshape(shape).copy()
-        if not ev.converged:
-            raise _AnalysisFailedError(ev, f"analysis failed: {ev.reason}")
-        fval, dfdx = loop.constraints(ev)
-        t = time.perf_counter()
-        loop.history.append({"iteration": len(loop.history), "cost": value, "SE": ev.strain_energy_mJ,
-                             "D": ev.output_displacement_mm, "EL": ev.energy_loss, "change": np.nan,
-                             **{f"vol{k + 1}": float(v) for k, v in enumerate(ev.volume_fractions)},
-                             "max_constraint": float(fval.max()), "seconds": t - clock["t"]})
-        clock["t"] = t
-        bar.update(len(loop.history), cost=value, SE=ev.strain_energy_mJ, D=ev.output_displacement_mm,
-                   EL=ev.energy_loss)
-        return value * loop.scale, grad.ravel() * loop.scale, fval, dfdx
-
-    bar = progress if isinstance(progress, Progress) else Progress(None, enabled=bool(progress))
-    try:
-        try:
-            res = minimize(evaluate, loop.x0.ravel(), 0.0, 1.0, method=s.optimizer, max_iter=s.max_iter,
-                           options={"xtol": 1e-2 * s.change_tol, "ftol_rel": 1e-6,
-                                    "inner_maxeval": s.inner_maxeval, "dual_ftol_rel": s.dual_ftol_rel})
-        except _AnalysisFailedError as exc:
-            return Design(x=loop.x0, evaluation=exc.evaluation, status="failed", reason=exc.reason,
-                          iterations=len(loop.history), seconds=time.perf_counter() - t0, cost=loop.cost,
-                          cost_value=float("nan"), initial_cost=loop.initial_cost, history=loop.history)
-        except FemError as exc:  # the cost failed at a trial point (an overflowing penalty): as the MMA path does
-            return _finish(loop, last_good["x"], "failed", f"iteration {len(loop.history)}: {exc}",
-                           len(loop.history), bar, time.perf_counter() - t0)
-        status = {"converged": "converged", "max_iter": "max_iter"}.get(res.status, "failed")
-        return _finish(loop, res.x.reshape(shape), status, res.reason, res.iterations, bar, time.perf_counter() - t0)
-    finally:
-        if not isinstance(progress, Progress):
-            bar.close()

@@ -7,6 +7,7 @@ arch at 60 x 30, all with exact double-precision factors.
 from __future__ import annotations
 
 import copy
+import io
 import json
 import tomllib
 from dataclasses import replace
@@ -19,6 +20,7 @@ from scipy import ndimage
 from fem.analysis import Model
 from fem.errors import FemError
 from fem.optim.optimize import STATUSES, Settings, optimize
+from fem.output.progress import Progress
 from fem.output.run_folder import write_run
 from fem.scene import scene_from_dict
 from fem.solve import make_solver
@@ -248,14 +250,15 @@ def _failing_amg(model: Model):
     return make_solver(("amg", {"maxiter": 1, "tol": 1e-14, "max_coarse": 10}), model._modes, "elasticity.solver")
 
 
-def _fail_solves_from_the_fourth_analysis(monkeypatch: pytest.MonkeyPatch) -> None:
-    """From the 4th analysis on, the elastic solver is AMG with one CG iteration: every solve misses its tolerance."""
+def _fail_solves_from_the_fourth_analysis(monkeypatch: pytest.MonkeyPatch, first: int = 4) -> None:
+    """From the 4th (``first``) analysis on, the elastic solver is AMG with one CG iteration: every solve misses
+    its tolerance."""
     original = Model.evaluate
     calls = {"n": 0}
 
     def evaluate(self, x, gradients=("strain_energy", "output_displacement", "energy_loss", "volume")):
         calls["n"] += 1
-        if calls["n"] == 4:
+        if calls["n"] == first:
             self.elastic_solver = _failing_amg(self)
         return original(self, x, gradients)
 
@@ -475,3 +478,78 @@ def test_every_optimizer_reports_a_cost_that_fails_mid_run_as_failed(optimizer: 
                  progress=False)
     assert d.status == "failed" and "the exponential penalty overflows" in d.reason, (d.status, d.reason)
     assert d.reason.startswith("iteration ")
+
+
+# --- one loop for every optimiser: progress, history, failure handling, stopping rules ---------------------
+
+OPTIMIZERS = ["mma", "nlopt_mma", "nlopt_ccsaq"]
+
+
+@pytest.mark.parametrize("optimizer", OPTIMIZERS)
+def test_every_optimizer_prints_one_line_and_records_one_row_per_iteration(optimizer: str) -> None:
+    scene = scene_from_dict(small_gripper(2, 1))
+    stream = io.StringIO()
+    d = optimize(scene, scene.uniform_design(), Settings(cost="lin", max_iter=6, optimizer=optimizer),
+                 progress=Progress(6, stream=stream))
+    assert (d.status, d.iterations) == ("max_iter", 6), d.reason
+    assert d.reason == "reached the iteration cap of 6"
+    lines = stream.getvalue().splitlines()
+    assert [line.split()[1] for line in lines[:-1]] == [f"{k}/6" for k in range(1, 7)]
+    assert all(line.startswith("iter ") and " change=" in line for line in lines[:-1])
+    assert lines[-1].startswith("final after 6 iterations cost=")
+    assert [h["iteration"] for h in d.history] == list(range(6))
+    assert list(d.history[0]) == ["iteration", "cost", "SE", "D", "EL", "change", "vol1", "max_constraint", "seconds"]
+    assert all(np.isfinite(h["change"]) and h["change"] > 0 for h in d.history)  # the step from each design
+
+
+@pytest.mark.parametrize("optimizer", OPTIMIZERS)
+def test_every_optimizer_reports_a_cost_that_is_not_finite_as_failed(optimizer: str, monkeypatch) -> None:
+    """A NaN cost at the 4th cost evaluation (the start's, then iterations 0, 1, 2) is the same failure for all."""
+    from fem.physics.costs import CostFunction
+
+    real = CostFunction.value_and_gradient
+    calls = {"n": 0}
+
+    def nan_at_the_fourth(self, ev):
+        calls["n"] += 1
+        value, grad = real(self, ev)
+        return (float("nan"), grad) if calls["n"] == 4 else (value, grad)
+
+    monkeypatch.setattr(CostFunction, "value_and_gradient", nan_at_the_fourth)
+    scene = scene_from_dict(small_gripper(2, 1))
+    d = optimize(scene, scene.uniform_design(), Settings(cost="lin", max_iter=10, optimizer=optimizer),
+                 progress=False)
+    assert (d.status, d.reason) == ("failed", "iteration 2: the cost or its gradient is not finite")
+    assert d.iterations == len(d.history) == 2
+
+
+@pytest.mark.parametrize("optimizer", OPTIMIZERS)
+def test_every_optimizer_checks_the_final_analysis(optimizer: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Start, uniform reference, iterations 0 and 1 solve exactly; the analysis of the design returned does not."""
+    scene = scene_from_dict(small_gripper(2, 1))
+    model = Model(scene)
+    _fail_solves_from_the_fourth_analysis(monkeypatch, first=5)
+    d = optimize(scene, scene.uniform_design(), Settings(cost="lin", max_iter=2, optimizer=optimizer),
+                 progress=False, model=model)
+    assert d.status == "failed" and d.reason.startswith("final analysis:"), d.reason
+    assert "above tolerance" in d.reason
+    assert d.iterations == 2 and not d.evaluation.converged
+
+
+@pytest.mark.parametrize("optimizer", ["nlopt_mma", "nlopt_ccsaq"])
+def test_the_stopping_rules_stop_nlopt_too(optimizer: str) -> None:
+    scene = scene_from_dict(small_gripper(2, 1))
+    d = optimize(scene, scene.uniform_design(),
+                 Settings(cost="lin", max_iter=20, stall_window=2, stall_rel=1e9, optimizer=optimizer), progress=False)
+    assert d.status == "stalled" and "in 2 iterations" in d.reason, d.reason
+    assert d.iterations == len(d.history) == 3  # the rule needs more than stall_window costs
+
+
+def test_nlopt_writes_no_checkpoint_and_starts_over(tmp_path: Path) -> None:
+    scene = scene_from_dict(small_gripper(2, 1))
+    settings = Settings(cost="lin", max_iter=4, checkpoint_every=2, optimizer="nlopt_mma")
+    first = optimize(scene, scene.uniform_design(), settings, out_dir=tmp_path / "run", progress=False)
+    assert (tmp_path / "run").is_dir() and not (tmp_path / "run" / "checkpoint.npz").exists()
+    again = optimize(scene, scene.uniform_design(), settings, out_dir=tmp_path / "run", progress=False)
+    assert not again.already_finished and again.iterations == first.iterations == 4
+    np.testing.assert_array_equal(again.x, first.x)
