@@ -17,20 +17,17 @@ import numpy as np
 from fem.cad.cuboids import cover_report, cuboid_cover
 from fem.cad.meshes import occupancy_mesh
 from fem.optim.mma import MMA
+from fem.optim.problems import compliance_like
 
 
 def mma_step(n: int, repeats: int = 3) -> dict:
-    rng = np.random.default_rng(0)
-    w = rng.uniform(0.1, 2.0, n)
-    x = rng.uniform(0.3, 0.5, n)
-    e = 1e-3 + x**3
-    weights = np.vstack([np.ones(n), (np.arange(n) < n // 2) * 2.0, rng.uniform(0.0, 2.0, n)]) / n
-    fval = weights @ x - np.array([0.4, 0.45, 0.42])
+    """One MMA step on :func:`fem.optim.problems.compliance_like` (the problem its tests solve), timed."""
+    x, values = compliance_like(n)
     times = []
     for _ in range(repeats):
         mma = MMA(n, 3, 0.0, 1.0)
         t = time.perf_counter()
-        mma.step(x, float(np.mean(w / e)), -3.0 * w * x**2 / e**2 / n, fval, weights)
+        mma.step(x, *values)
         times.append(time.perf_counter() - t)
     return {"n": n, "best_s": min(times), "median_s": float(np.median(times)),
             "newton_steps": int(mma.last_solution.newton_iterations)}

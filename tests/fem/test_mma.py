@@ -13,6 +13,7 @@ from fem.optim.mma import MMA
 from fem.optim.mma_subproblem import Subproblem, _InteriorPoint, solve_subproblem
 from fem.optim.nlopt_mma import NloptCCSA, _Evaluations
 from fem.optim.optimizers import METHODS, minimize
+from fem.optim.problems import compliance_like
 
 # --- the test problems of docs/peer-checks.md, section 3 ----------------------------------------
 SPHERE_CENTRES = np.array([[5.0, 2.0, 1.0], [3.0, 4.0, 3.0]])
@@ -92,6 +93,25 @@ def test_state_dict_resume_is_bit_identical(tmp_path):
     assert not np.array_equal(fresh[0], reference[5])
 
 
+def test_minimize_continues_a_run_restored_from_its_state(tmp_path):
+    """The one MMA loop (MMA.minimize, also behind optimizers.minimize and the design loop) resumes exactly."""
+    evaluate, x0, lo, hi, *_ = PROBLEMS["two_spheres"]
+    whole = MMA(3, 2, lo, hi, xtol=0.0).minimize(evaluate, x0, max_iter=12)
+    first = MMA(3, 2, lo, hi, xtol=0.0)
+    head = first.minimize(evaluate, x0, max_iter=5)
+    np.savez(tmp_path / "mma.npz", **first.state_dict())
+    resumed = MMA(3, 2, lo, hi, xtol=0.0)
+    with np.load(tmp_path / "mma.npz") as saved:
+        resumed.load_state_dict(dict(saved))
+    tail = resumed.minimize(evaluate, head.x, max_iter=7)
+    assert head.status == tail.status == whole.status == "max_iter"
+    assert resumed.iteration == whole.iterations == 12
+    assert np.array_equal(tail.x, whole.x) and tail.f0 == whole.f0
+    # the restored state matters: a fresh optimiser continuing from x5 ends elsewhere
+    fresh = MMA(3, 2, lo, hi, xtol=0.0).minimize(evaluate, head.x, max_iter=7)
+    assert not np.array_equal(fresh.x, whole.x)
+
+
 def test_state_dict_is_plain_arrays_and_ints():
     mma = MMA(4, 1, 0.0, 1.0)
     state = mma.state_dict()
@@ -164,23 +184,18 @@ def test_newton_direction_solves_the_linearised_kkt_system(n, m, eps):
 
 
 def compliance_like_step(n, repeats=3):
-    """One MMA step on a separable compliance-like problem with 3 linear "volume" constraints.
+    """One MMA step on the compliance-like problem (:func:`fem.optim.problems.compliance_like`).
 
     min mean(w / (1e-3 + x^3)) s.t. three weighted means of x below bounds, 0 <= x <= 1: the
     scaling of density-based topology optimisation (functions O(1), sensitivities O(1/n)).
     Returns the best time of ``repeats`` runs in seconds and the Newton steps taken.
     """
-    rng = np.random.default_rng(0)
-    w = rng.uniform(0.1, 2.0, n)
-    x = rng.uniform(0.3, 0.5, n)
-    e = 1e-3 + x**3
-    weights = np.vstack([np.ones(n), (np.arange(n) < n // 2) * 2.0, rng.uniform(0.0, 2.0, n)]) / n
-    fval = weights @ x - np.array([0.4, 0.45, 0.42])
+    x, values = compliance_like(n)
     best = np.inf
     for _ in range(repeats):
         mma = MMA(n, 3, 0.0, 1.0)
         start = time.perf_counter()
-        xnew = mma.step(x, float(np.mean(w / e)), -3.0 * w * x**2 / e**2 / n, fval, weights)
+        xnew = mma.step(x, *values)
         best = min(best, time.perf_counter() - start)
     sol = mma.last_solution
     assert sol.residual_max < 1e-6 and np.max(sol.y) < 1e-6  # solved, constraints met without y
