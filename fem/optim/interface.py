@@ -170,7 +170,8 @@ class Optimizer:
     -----
     An optimiser is a dataclass that adds its settings as keyword-only fields
     (:meth:`options` lists them), checks them in ``__post_init__`` after this
-    class's checks, and implements :meth:`minimize`.
+    class's checks, and implements ``_iterate(evaluate, x0, max_iter, callback,
+    first)``, the iterations of :meth:`minimize` after its checks.
     """
 
     n: int
@@ -223,13 +224,14 @@ class Optimizer:
         -------
         OptimizeResult
         """
-        raise NotImplementedError
-
-    def _start(self, x0: object, max_iter: object) -> tuple[np.ndarray, int]:
-        """Check the start of :meth:`minimize`: ``max_iter`` and a copy of ``x0`` inside the box."""
         max_iter = check_int("max_iter", max_iter, low=1)
         x0 = np.array(x0, dtype=np.float64)
         if x0.shape != (self.n,) or np.any(x0 < self.xmin) or np.any(x0 > self.xmax):
             raise FemError(f"x0 must have shape ({self.n},) and lie inside [xmin, xmax]; "
                            "clip the start point into the box")
-        return x0, max_iter
+        return self._iterate(evaluate, x0, max_iter, callback, first)
+
+    def _iterate(self, evaluate: Evaluate, x0: np.ndarray, max_iter: int, callback: Callback | None,
+                 first: tuple | None) -> OptimizeResult:
+        """The iterations of :meth:`minimize`, from a checked copy of ``x0``."""
+        raise NotImplementedError

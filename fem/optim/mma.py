@@ -113,8 +113,15 @@ class MMA(Optimizer):
 
     Notes
     -----
+    :meth:`minimize` iterates one :meth:`step` and one evaluation of the new
+    iterate per iteration. It ends ``"converged"`` when a step changes every
+    variable by less than ``xtol``, ``"max_iter"`` after ``max_iter``
+    iterations and ``"stopped"`` when the callback, called after every
+    evaluation of a new iterate, returns true; the result is the last iterate.
+
     The optimiser keeps only the state of :meth:`state_dict`; a run resumed
-    from a saved state reproduces the uninterrupted run bit for bit.
+    from a saved state (:meth:`load_state_dict`, then :meth:`minimize` from the
+    last iterate) reproduces the uninterrupted run bit for bit.
 
     Svanberg's constants assume well-scaled functions. The curvature term
     ``raa0 / (xmax - xmin)`` is added to every sensitivity: when sensitivities
@@ -163,25 +170,9 @@ class MMA(Optimizer):
         self.last_solution: SubproblemSolution | None = None
 
     # --- the iterations ----------------------------------------------------------
-    def minimize(
-        self,
-        evaluate: Evaluate,
-        x0: np.ndarray,
-        *,
-        max_iter: int,
-        callback: Callback | None = None,
-        first: tuple | None = None,
-    ) -> OptimizeResult:
-        """Iterate from ``x0``: one :meth:`step` and one evaluation of the new iterate per iteration.
-
-        The run ends ``"converged"`` when a step changes every variable by less than ``xtol``,
-        ``"max_iter"`` after ``max_iter`` iterations, and ``"stopped"`` when
-        ``callback(iteration, x, f0, fval)``, called after every evaluation of a new iterate, returns
-        true; the result is the last iterate. The optimiser's state carries over from earlier steps,
-        so an optimiser restored with :meth:`load_state_dict` continues the run it was saved from.
-        See :meth:`fem.optim.interface.Optimizer.minimize` for the parameters.
-        """
-        x, max_iter = self._start(x0, max_iter)
+    def _iterate(self, evaluate: Evaluate, x: np.ndarray, max_iter: int, callback: Callback | None,
+                 first: tuple | None) -> OptimizeResult:
+        """:meth:`minimize`: one :meth:`step` and one evaluation of the new iterate per iteration (see the Notes)."""
         values = checked_evaluation(evaluate, x, self.m) if first is None else first
         status, reason = "max_iter", f"reached max_iter = {max_iter} iterations"
         for it in range(1, max_iter + 1):

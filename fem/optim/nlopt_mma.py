@@ -175,22 +175,14 @@ class NloptCCSA(Optimizer):
         opt.set_param("dual_ftol_rel", self.dual_ftol_rel)
         return opt
 
-    def minimize(
-        self,
-        evaluate: Evaluate,
-        x0: np.ndarray,
-        *,
-        max_iter: int,
-        callback: Callback | None = None,
-        first: tuple | None = None,
-    ) -> OptimizeResult:
-        """Run NLopt from ``x0`` for at most ``max_iter`` evaluations past the start.
+    def _iterate(self, evaluate: Evaluate, x0: np.ndarray, max_iter: int, callback: Callback | None,
+                 first: tuple | None) -> OptimizeResult:
+        """:meth:`minimize`: NLopt from ``x0`` for at most ``max_iter`` evaluations past the start.
 
         ``callback(iteration, x, f0, fval)`` runs after every new evaluation (the start's too, as
         iteration 0, unless ``first`` is given); a true return value stops the run with the best point
-        so far. See :meth:`fem.optim.interface.Optimizer.minimize` for the parameters.
+        so far.
         """
-        x0, max_iter = self._start(x0, max_iter)
         evals = _Evaluations(evaluate, self.m, self.constraint_tol, callback)
         if first is not None:
             evals.seed(x0, first)
