@@ -464,8 +464,8 @@ class _Run:
     iteration cap, and a checkpoint every ``checkpoint_every`` iterations and when a rule fires (taken
     before the next analysis, so that a resumed run repeats it exactly). Once a rule has fired, the
     design asked for is analysed once more, as the final design of the own MMA (its last iterate), and
-    the callback stops the optimiser. For MMA this is, analysis for analysis, the loop "analyse, step,
-    record, check" of Svanberg's papers.
+    the callback stops the optimiser. For the own MMA the analyses come in the order of the plain loop
+    "analyse, step, record, check", so that a run and its resumed copy repeat each other bit for bit.
     """
 
     def __init__(self, loop: _Loop, bar: Progress, ckpt: Path | None, fingerprint: str, t_start: float) -> None:
