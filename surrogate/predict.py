@@ -16,6 +16,7 @@ from surrogate.dataset import CENTRE_POSE, query_dataset, read_query_design
 from surrogate.errors import SurrogateError
 from surrogate.features import POSE_COLUMNS, FeatureSpec
 from surrogate.names import OBJECTS
+from surrogate.pairs import check_run_folder
 from surrogate.parallel import background_map
 from surrogate.registry import Registry
 
@@ -27,7 +28,10 @@ def predict_designs(run_dirs: Sequence[str | Path], registry_root: str | Path, v
                     workers: int | None = None) -> dict:
     """Mean and std of the retention force of each design and object at the centre pose.
 
-    ``vacuum_kPa`` defaults to the median vacuum of the model's training grasps. The run folders are read
+    ``vacuum_kPa`` defaults to the median vacuum of the model's training grasps. A model trained on
+    screening/full pairs (its card has ``fidelity_pair``) predicts the force of the design that promotion
+    makes of a screening run, and refuses a run folder of other settings (:mod:`surrogate.pairs`). The
+    run folders are read
     (and a response model's contact features computed) by ``workers`` processes (default: every CPU;
     :func:`surrogate.parallel.background_map`) while the model loads.
     """
@@ -45,6 +49,8 @@ def predict_designs(run_dirs: Sequence[str | Path], registry_root: str | Path, v
         raise SurrogateError(f"objects {bad or list(objects)}: choose among {list(spec.objects)}")
     if vacuum_kPa is None:
         vacuum_kPa = float((card.get("data") or {}).get("vacuum_kPa_median") or -60.0)
+    for p in run_dirs:  # a model trained on screening/full pairs answers for its screening runs only
+        check_run_folder(card, p)
     read = functools.partial(read_query_design, spec=spec, objects=tuple(objects), pose=CENTRE_POSE)
     with background_map(read, [Path(p) for p in run_dirs], workers) as results:
         model, card = registry.load(version)

@@ -267,6 +267,28 @@ class Registry:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
 
+    def import_version(self, source: Registry, version: str, origin: str, notes: str = "") -> str:
+        """Copy ``version`` of another registry in as this one's next version; returns its name.
+
+        The weights are copied byte for byte (their SHA-256 is checked against the source card); the card
+        keeps everything but its version name and gains ``imported_from`` (``origin``, as the caller names the
+        source, and the source version).
+        """
+        card = source.card(version)
+        folder = source._folder(version)
+        tmp = Path(tempfile.mkdtemp(prefix=".new-", dir=self.root))
+        try:
+            for name, digest in (card.get("files") or {}).items():
+                if _sha256(folder / name) != digest:
+                    raise SurrogateError(f"registry {folder / name}: not the file its card lists (SHA-256 differs)")
+                shutil.copyfile(folder / name, tmp / name)
+            new = {**card, "imported_from": {"origin": origin, "version": version},
+                   "notes": notes or f"imported from {origin} {version}"}
+            return self._commit(tmp, new, None)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+
     def _commit(self, tmp: Path, card: dict, version: str | None) -> str:
         for _ in range(1000):
             name = version or f"v{self._next_number()}"

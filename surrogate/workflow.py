@@ -98,7 +98,8 @@ def _scored(name: str, model, dataset, splits, train_mask=None) -> tuple[dict, t
 def retrain(log_dirs: Sequence[str | Path], designs_dir: str | Path | None, registry_root: str | Path, *,
             kind: str = DEFAULT_KIND, params: Mapping[str, Any] | None = None, n_folds: int = 5, seed: int = 0,
             split: str = "design", metric: str = "rmse", min_gain: float = 0.0, force_promote: bool = False,
-            report_dir: str | Path | None = None, response: bool | None = None) -> dict:
+            report_dir: str | Path | None = None, response: bool | None = None, oof: bool = False,
+            oof_before_cycle: int | None = None) -> dict:
     """Train on every log so far plus ``log_dirs``, compare with the current model, store, maybe promote.
 
     Parameters
@@ -123,11 +124,17 @@ def retrain(log_dirs: Sequence[str | Path], designs_dir: str | Path | None, regi
     response : bool, optional
         Give the new model the designs' actuated response (``response.json``, :mod:`surrogate.response`);
         default: as the current model has it (none: no). The current model is refit with its own features.
+    oof, oof_before_cycle : bool, int, optional
+        Also return (and keep in the new version's card, ``metrics.oof``) per design and object the mean
+        of the new model's out-of-fold predictions over the design's grasps at the centre pose (before the
+        durability cycle ``oof_before_cycle``, when given): what a campaign's rank gate compares with the
+        measured means over the same grasps.
 
     Returns
     -------
     dict
-        ``version``, ``promoted``, ``reason``, ``current_before``, ``report``, ``metrics``, ``dataset``.
+        ``version``, ``promoted``, ``reason``, ``current_before``, ``report``, ``metrics``, ``dataset``
+        (and ``oof``).
     """
     registry = Registry(registry_root, create=True)
     state = registry.read_logs_state()
@@ -185,6 +192,8 @@ def retrain(log_dirs: Sequence[str | Path], designs_dir: str | Path | None, regi
                "current_cv": cur_entry["metrics"] if cur_entry else None,
                "baseline_linear_cv": base_entry["metrics"], "promotion_metric": metric,
                "interval_scale": scale, "split_interval_scales": new_entry["split_interval_scales"]}
+    if oof:
+        metrics["oof"] = _centre_means(dataset, mean, oof_before_cycle)
     version = registry.save(final, dataset, metrics=metrics, notes=f"retrain; {reason}")
     if promoted:
         registry.promote(version, reason)
@@ -204,9 +213,24 @@ def retrain(log_dirs: Sequence[str | Path], designs_dir: str | Path | None, regi
     folder = write_report(registry.root / "reports" / version, report, dataset.y, mean, std, dataset.objects)
     if report_dir is not None:
         write_report(report_dir, report, dataset.y, mean, std, dataset.objects)
-    return finite_or_none({"version": version, "promoted": promoted, "reason": reason, "current_before": current,
-                           "report": str(folder), "metrics": {e["name"]: e["metrics"] for e in entries},
-                           "dataset": dataset.summary()})
+    out = {"version": version, "promoted": promoted, "reason": reason, "current_before": current,
+           "report": str(folder), "metrics": {e["name"]: e["metrics"] for e in entries},
+           "dataset": dataset.summary()}
+    if oof:
+        out["oof"] = metrics["oof"]
+    return finite_or_none(out)
+
+
+def _centre_means(dataset, values: np.ndarray, before_cycle: int | None = None) -> dict[str, dict[str, float]]:
+    """Per design and object, the mean of ``values`` over its rows at the centre pose (before ``before_cycle``)."""
+    keep = dataset.centre_mask()
+    if before_cycle:
+        keep &= np.asarray(dataset.rows["cycle"]) < before_cycle
+    out: dict[str, dict[str, list[float]]] = {}
+    for d, o, v in zip(dataset.groups[keep].tolist(), dataset.objects[keep].tolist(), values[keep].tolist(),
+                       strict=True):
+        out.setdefault(d, {}).setdefault(o, []).append(v)
+    return {d: {o: float(np.mean(v)) for o, v in objs.items()} for d, objs in out.items()}
 
 
 def evaluate(registry_root: str | Path, log_dirs: Sequence[str | Path] = (), designs_dir: str | Path | None = None,

@@ -8,7 +8,10 @@ design has the predictive mean :math:`\\mu` and standard deviation
 * ``OBJECT@robust``: the mean of :math:`\\mu` and of :math:`\\sigma` over the plan's poses;
 * ``OBJECT@durable``: the centre pose at the durability cycle;
 
-all at the plan's vacuum set point. The acquisition is
+all at the plan's vacuum set point, corrected by the campaign's in-campaign update when it has one
+(:mod:`loop.campaign.adapter`: :math:`\\mu \\to a + b \\mu`, :math:`\\sigma \\to c b \\sigma`). A model
+trained on screening/full pairs scores screening runs only (:mod:`surrogate.pairs`) and gives a promoted
+design the score of its screening run (:func:`score_promoted`). The acquisition is
 
 * ``ucb``: :math:`\\mu + \\kappa \\sigma`;
 * ``ei``: the expected improvement over the best measured value :math:`f^*`
@@ -29,7 +32,7 @@ before the durability cycle (``OBJECT``), over every pose before it
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,7 +42,7 @@ import numpy as np
 from loop.campaign.config import AcquisitionConfig, LabConfig, Objective
 from loop.errors import LoopError
 
-__all__ = ["PriorScorer", "Scores", "SurrogateScorer", "measured_values", "prior_value"]
+__all__ = ["PriorScorer", "Scores", "SurrogateScorer", "measured_values", "prior_value", "score_promoted"]
 
 CENTRE = (0.0, 0.0, 0.0, 0.0)
 
@@ -103,14 +106,21 @@ class SurrogateScorer:
     """
 
     def __init__(self, registry: Path, version: str, acquisition: AcquisitionConfig, lab: LabConfig,
-                 best: dict[str, float] | None = None) -> None:
+                 best: dict[str, float] | None = None, correction: Mapping[str, Any] | None = None) -> None:
+        from loop.campaign.adapter import Correction
         from surrogate.registry import Registry
 
         self.model, self.card = Registry(registry).load(version)
         self.version = version
         self.acquisition, self.lab = acquisition, lab
         self.best = dict(best or {})
+        self.correction = {name: Correction.from_dict(c) for name, c in (correction or {}).items()}
         self.label = f"surrogate:{version}:{acquisition.kind}"
+
+    @property
+    def pairs(self) -> bool:
+        """Whether the model was trained on screening/full pairs (then it scores screening runs only)."""
+        return isinstance(self.card.get("fidelity_pair"), Mapping)
 
     def _poses(self, objective: Objective) -> list[tuple[float, float, float, float]]:
         if objective.kind != "robust":
@@ -123,7 +133,14 @@ class SurrogateScorer:
         """Mean and std (N) of ``objective`` for each run folder."""
         from surrogate.archive import read_design
         from surrogate.dataset import query_dataset
+        from surrogate.errors import SurrogateError
+        from surrogate.pairs import check_run_folder
 
+        try:
+            for p in run_dirs:
+                check_run_folder(self.card, p)
+        except SurrogateError as exc:
+            raise LoopError(str(exc)) from None
         spec = self.model.spec_
         if spec.response:
             from loop.lab.response import ensure_responses
@@ -140,7 +157,10 @@ class SurrogateScorer:
             order = [where[r.design_id] for r in records]
             means.append(np.asarray(mean)[order])
             stds.append(np.asarray(std)[order])
-        return np.mean(means, axis=0), np.mean(stds, axis=0)
+        mean, std = np.mean(means, axis=0), np.mean(stds, axis=0)
+        if objective.name in self.correction:
+            mean, std = self.correction[objective.name].apply(mean, std)
+        return mean, std
 
     def acquire(self, mean: np.ndarray, std: np.ndarray, objective: Objective) -> np.ndarray:
         """The acquisition of the module docstring."""
@@ -168,6 +188,14 @@ class SurrogateScorer:
             out.append(Scores(tuple(float(c[0][i]) for c in cols), tuple(float(c[1][i]) for c in cols),
                               tuple(float(c[2][i]) for c in cols), self.label))
         return out
+
+
+def score_promoted(scorer: PriorScorer | SurrogateScorer, screening_dir: Path, full_dir: Path) -> Scores:
+    """The score of a promoted design: a pair model's score of its screening run (what it was trained to
+    read), the prior of the full run itself, and any other surrogate's score of the full run."""
+    if isinstance(scorer, SurrogateScorer) and scorer.pairs:
+        return scorer.score([screening_dir])[0]
+    return scorer.score([full_dir])[0]
 
 
 def measured_values(store: Path, objectives: Sequence[Objective], durability_cycles: int | None,

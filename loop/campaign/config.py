@@ -48,15 +48,21 @@ Every key, with its default (relative paths are relative to the config file)::
     objectives = ["sphere"]        # "OBJECT", "OBJECT@robust" (mean over the plan's poses),
                                    # "OBJECT@durable" (at the durability cycle); several: multi-objective
     [surrogate]
-    kind = "gradient_boosting"     # paper_linear | gradient_boosting | deep_ensemble
+    init = "default"               # the model round 1 starts from: "default" (shipped), "PATH[:vN]" (a registry),
+                                   # or "none" (cold start); see loop.campaign.pretrained
+    update = "correct"             # after each lab round: "correct" (a shrunk linear correction of the model's
+                                   # predictions, seconds; loop.campaign.adapter), "refit" (retrain on every log,
+                                   # minutes) or "none" (frozen); default "correct" with a model, else "refit"
+    gate = "rank"                  # "rank": the surrogate scores a round only while it ranks the tested designs
+                                   # no worse than the prior (loop.campaign.gate); "off": whenever there is one
+    belief_weight = 10.0           # the model card's offline rank correlations count as this many designs
+    kind = "gradient_boosting"     # refit: paper_linear | gradient_boosting | deep_ensemble
     folds = 5
     metric = "rmse"
     min_gain = 0.0
-    min_cv_r2 = 0.0                # score by the surrogate only once its cross-validated R^2 exceeds this
-                                   # (before: the prior); "off" uses any promoted surrogate
-    response = false               # also learn from the designs' actuated response and contact features
+    response = false               # refit: also learn from the designs' actuated response and contact features
                                    # (gripforge lab respond; written for every design the loop meets)
-    # [surrogate.params] ...       model parameters
+    # [surrogate.params] ...       refit: model parameters
 
     [lab]
     backend = "virtual"            # or "rig": plan files out, log files in
@@ -105,6 +111,10 @@ MODES = ("closed_loop", "open_loop")
 SAMPLERS = ("tpe", "cmaes", "nsga2", "random")
 ACQUISITIONS = ("ucb", "ei", "mean")
 PRIORS = ("cost", "closing")
+#: What a campaign does to its surrogate after each lab round (loop.campaign.retraining).
+UPDATES = ("correct", "refit", "none")
+#: Whether the surrogate must out-rank the prior before it scores (loop.campaign.gate).
+GATES = ("rank", "off")
 BACKENDS = ("virtual", "rig")
 OBJECTIVE_KINDS = ("force", "robust", "durable")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
@@ -217,8 +227,18 @@ class SurrogateConfig:
     metric: str = "rmse"
     min_gain: float = 0.0
     enabled: bool = True
-    min_cv_r2: float | None = 0.0
     response: bool = False
+    init: Any = None  # loop.campaign.pretrained.InitModel, or None for a cold start
+    update: str = "refit"
+    gate: str = "rank"
+    belief_weight: float = 10.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "params": dict(self.params), "folds": self.folds, "metric": self.metric,
+                "min_gain": self.min_gain, "enabled": self.enabled,
+                "init": None if self.init is None else self.init.identity(), "update": self.update,
+                "gate": self.gate, "belief_weight": self.belief_weight,
+                **({"response": True} if self.response else {})}
 
 
 @dataclass(frozen=True)
@@ -292,11 +312,7 @@ class CampaignConfig:
             "acquisition": {"kind": self.acquisition.kind, "kappa": self.acquisition.kappa,
                             "xi": self.acquisition.xi, "prior": self.acquisition.prior,
                             "objectives": [o.name for o in self.acquisition.objectives]},
-            "surrogate": {"kind": self.surrogate.kind, "params": dict(self.surrogate.params),
-                          "folds": self.surrogate.folds, "metric": self.surrogate.metric,
-                          "min_gain": self.surrogate.min_gain, "enabled": self.surrogate.enabled,
-                          "min_cv_r2": self.surrogate.min_cv_r2,
-                          **({"response": True} if self.surrogate.response else {})},
+            "surrogate": self.surrogate.as_dict(),
             "lab": {"backend": lab.backend, "objects": list(lab.objects), "repeats": lab.repeats,
                     "poses": lab.poses if isinstance(lab.poses, str) else list(lab.poses),
                     "vacuum_kPa": lab.vacuum_kPa, "durability_cycles": lab.durability_cycles,
@@ -427,12 +443,18 @@ def _acquisition(top: ConfigTable, lab_objects: tuple[str, ...], durability: int
     return AcquisitionConfig(kind, kappa, xi, prior, objectives)
 
 
-def _surrogate(top: ConfigTable, open_loop: bool) -> SurrogateConfig:
+def _surrogate(top: ConfigTable, open_loop: bool, base: Path, screening: Fidelity, full: Fidelity
+               ) -> SurrogateConfig:
+    from loop.campaign.pretrained import check_pair, resolve_init
     from surrogate.base import MODEL_KINDS
     from surrogate.registry import METRICS
 
     t = top.sub("surrogate")
-    t.check({"kind", "params", "folds", "metric", "min_gain", "min_cv_r2", "response"})
+    if "min_cv_r2" in t.data:
+        raise t.fail("min_cv_r2", "was replaced by the rank-correlation gate: remove it (gate = \"rank\", the "
+                                  "default, or gate = \"off\")")
+    t.check({"kind", "params", "folds", "metric", "min_gain", "response", "init", "update", "gate",
+             "belief_weight"})
     kind = t.choice("kind", tuple(sorted(MODEL_KINDS)), "gradient_boosting")
     params = t.get("params", dict, {})
     folds = t.positive("folds", 5)
@@ -440,12 +462,23 @@ def _surrogate(top: ConfigTable, open_loop: bool) -> SurrogateConfig:
         raise t.fail("folds", f"must be at least 2, got {folds}")
     metric = t.choice("metric", tuple(sorted(METRICS)), "rmse")
     min_gain = t.get("min_gain", float, 0.0)
-    raw = t.data.get("min_cv_r2")
-    if isinstance(raw, str) and raw != "off":
-        raise t.fail("min_cv_r2", f'must be a number or "off", got {raw!r}')
-    min_cv_r2 = None if raw == "off" else t.get("min_cv_r2", float, 0.0)
-    return SurrogateConfig(kind, dict(params), folds, metric, min_gain, enabled=not open_loop, min_cv_r2=min_cv_r2,
-                           response=t.get("response", bool, False))
+    given = t.get("init", str, "none" if open_loop else "default")
+    if open_loop and given != "none":
+        raise t.fail("init", f"= {given!r}: the open loop uses no surrogate; remove it")
+    where = f"{t.prefix}{t.key('init')}"
+    init = resolve_init(given, base, where)
+    if init is not None:
+        check_pair(init, screening, full, where)
+    update = t.choice("update", UPDATES, "correct" if init is not None else "refit")
+    if update == "correct" and init is None:
+        raise t.fail("update", '= "correct" corrects a pretrained model: give init, or use update = "refit"')
+    gate = t.choice("gate", GATES, "rank")
+    belief_weight = t.get("belief_weight", float, 10.0)
+    if belief_weight < 0:
+        raise t.fail("belief_weight", f"must be >= 0 (designs), got {belief_weight}")
+    return SurrogateConfig(kind, dict(params), folds, metric, min_gain, enabled=not open_loop,
+                           response=t.get("response", bool, False), init=init, update=update, gate=gate,
+                           belief_weight=belief_weight)
 
 
 def _lab(top: ConfigTable, base: Path) -> LabConfig:
@@ -589,7 +622,7 @@ def load_config(path: str | os.PathLike[str]) -> CampaignConfig:
     lab = _lab(top, base)
     acquisition = _acquisition(top, lab.objects, lab.durability_cycles)
     sampler = _sampler(top, open_loop, len(acquisition.objectives))
-    surrogate = _surrogate(top, open_loop)
+    surrogate = _surrogate(top, open_loop, base, screening, full)
     sel = top.sub("selection")
     sel.check({"diversity"})
     out = top.get("out", str, None)

@@ -27,6 +27,7 @@ class CampaignContext(Protocol):
     session: str
     watch: StaleWatch
     poll_s: float
+    retraining: Any  # loop.campaign.retraining.Retraining: Scoring seeds the registry through it
 
     @property
     def storage(self) -> Any:

@@ -1,7 +1,10 @@
 """Promotion and the lab batch: the round's best trials re-optimised at the full level, then a diverse batch.
 
 Steps 4 and 5 of :mod:`loop.campaign.runner`: the best ``promote`` trials (Pareto rank, then the first
-objective) are optimised again at the full level and scored, each becoming a trial of ``<name>/full``; then
+objective) are optimised again at the full level and scored (a surrogate trained on screening/full pairs gives
+each the score of its screening run: :func:`loop.campaign.acquisition.score_promoted`), each becoming a trial of
+``<name>/full``; every entry records the screening run it came from (``screening_run_dir``, the input of the
+pair); then
 ``designs_per_round`` promoted designs not tested before are chosen by greedy max-min distance
 (:mod:`loop.campaign.selection`).
 """
@@ -21,6 +24,7 @@ class Promotion(CampaignPart):
         """Optimise the round's best trials at the full level (or reuse their folders on one level)."""
         import optuna
 
+        from loop.campaign.acquisition import score_promoted
         from loop.campaign.evaluate import design_id, run_design
         from loop.campaign.selection import rank
         from loop.campaign.space import design_from_params
@@ -36,7 +40,8 @@ class Promotion(CampaignPart):
         entries = []
         for t in top:
             source = f"r{k:02d}#{t.number}"
-            entry = {"trial": t.number, "screening_values": list(t.values), "layers": t.user_attrs.get("layers")}
+            entry = {"trial": t.number, "screening_values": list(t.values), "layers": t.user_attrs.get("layers"),
+                     "screening_run_dir": t.user_attrs.get("run_dir")}
             if t.user_attrs.get("fidelity") == "full" or not cfg.two_levels:
                 entry.update(design_id=t.user_attrs["design_id"], run_dir=t.user_attrs["run_dir"],
                              status=t.user_attrs["to"]["status"], values=list(t.values),
@@ -54,7 +59,7 @@ class Promotion(CampaignPart):
                      "layers": t.user_attrs.get("layers"),
                      "to": {"status": outcome.status, "reason": outcome.reason, **outcome.metrics}}
             if outcome.ok:
-                sc = scorer.score([run_dir])[0]
+                sc = score_promoted(scorer, self.campaign.paths.root / t.user_attrs["run_dir"], run_dir)
                 entry.update(values=list(sc.values), scores=sc.as_dict(self.campaign.objectives))
                 attrs["scores"] = entry["scores"]
                 trial = optuna.trial.create_trial(params=t.params, distributions=t.distributions,

@@ -157,8 +157,11 @@ def worker_config(record: dict, root: Path, storage_label: str) -> Any:
     acquisition = AcquisitionConfig(a["kind"], a["kappa"], a["xi"], a["prior"],
                                     tuple(Objective.parse(o, "the published config") for o in a["objectives"]))
     s = c["surrogate"]
+    # a worker scores with the round's published version and correction; the init model was used by the
+    # coordinator (its identity stays in the published config)
     surrogate = SurrogateConfig(s["kind"], dict(s["params"]), s["folds"], s["metric"], s["min_gain"], s["enabled"],
-                                s.get("min_cv_r2"))
+                                bool(s.get("response")), None, s.get("update", "refit"), s.get("gate", "rank"),
+                                float(s.get("belief_weight", 10.0)))
     lab = c["lab"]
     poses = lab["poses"] if isinstance(lab["poses"], str) else tuple(lab["poses"])
     lab_cfg = LabConfig(lab["backend"], tuple(lab["objects"]), lab["repeats"], poses, lab["vacuum_kPa"],

@@ -41,7 +41,7 @@ STEPS = ("trials", "promoted", "selected", "tested", "imported", "done")
 MUTABLE = ("rounds", "source", "out", "description", "screening.scene", "full.scene", "lab.poll_s", "lab.wait_s")
 #: Entries added after campaigns were first recorded, with the value that reproduces what a campaign recorded
 #: without them did, and the config line that gives that value.
-ADDED = {"surrogate.min_cv_r2": (None, '[surrogate] min_cv_r2 = "off"')}
+ADDED: dict[str, tuple[Any, str]] = {}
 
 
 def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:

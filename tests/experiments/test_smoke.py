@@ -156,9 +156,34 @@ def surrogate_ceilings(tmp: Path) -> tuple:
                "--out", tmp / "out.json"), tmp / "out.json"
 
 
+def _pairs(tmp: Path, genomes: int = 3) -> tuple[subprocess.CompletedProcess, Path]:
+    """Pretraining pairs on the campaign tests' coarse grippers (one MMA iteration a level)."""
+    config = write_campaign(tmp, name="pairs", rounds=1)
+    config.write_text(config.read_text().replace("max_iter = 3\n", "max_iter = 1\n"))
+    proc = run("surrogate/make_pairs.py", "--config", config, "--out", tmp / "pairs", "--genomes", genomes,
+               "--chunk", "3")
+    return proc, config
+
+
+def surrogate_make_pairs(tmp: Path) -> tuple:
+    proc, _ = _pairs(tmp)
+    return proc, tmp / "pairs"
+
+
+def surrogate_pretrain(tmp: Path) -> tuple:
+    """Six pairs as :func:`surrogate_make_pairs` makes them, trained (two small members, two folds), not shipped."""
+    made, config = _pairs(tmp, 6)
+    ok(made)
+    params = json.dumps({"n_members": 2, "max_epochs": 3, "channels": 2, "hidden": 8})
+    return run("surrogate/pretrain.py", "--pairs", tmp / "pairs", "--config", config, "--folds", "2",
+               "--params", params, "--no-response", "--report", tmp / "report"), tmp
+
+
 #: Every runnable script and its run, the longest first (they start in this order).
 SCRIPTS: dict[str, Callable[[Path], tuple]] = {
     "campaigns/benchmark.py": campaign_benchmark,
+    "surrogate/pretrain.py": surrogate_pretrain,
+    "surrogate/make_pairs.py": surrogate_make_pairs,
     "surrogate/make_dataset.py": surrogate_make_dataset,
     "fidelity/study.py": fidelity_study,
     "surrogate/bench_response.py": surrogate_bench_response,
@@ -335,3 +360,36 @@ def test_surrogate_make_dataset(smoke):
     table = pq.read_table(logs[0])
     assert table.num_rows == 3 * 5 * 3  # three objects, five poses, three repeats
     assert set(table.column("design_id").to_pylist()) == {"lin-d00"}
+
+
+def test_surrogate_make_pairs(smoke):
+    proc, out = smoke("surrogate/make_pairs.py")
+    summary = json.loads(ok(proc).stdout.strip().splitlines()[-1])
+    assert summary["genomes"] == 3 and summary["pairs"] == 3 and summary["grasps"] == 3 * 12
+    made = json.loads((out / "pairs.json").read_text())
+    import pyarrow.parquet as pq
+
+    full = pq.read_table(out / "logs" / "full" / "c000.parquet").column("design_id").to_pylist()
+    pairs = pq.read_table(out / "logs" / "pairs" / "c000.parquet").column("design_id").to_pylist()
+    screening_of = {e["full"]["design_id"]: e["screening"]["design_id"] for e in made["pairs"]}
+    assert len(full) == len(pairs) == 36 and [screening_of[d] for d in full] == pairs  # the same rows, relabelled
+    for e in made["pairs"]:
+        for level in ("screening", "full"):
+            run_dir = out / "designs" / e[level]["design_id"]
+            assert (run_dir / "result.json").is_file() and (run_dir / "response.json").is_file()
+    # genome g is the same draw whatever the run: the folder names are digests of the parameters
+    from experiments.surrogate.make_pairs import genome_params
+    from loop.campaign.config import load_config
+    from loop.campaign.evaluate import design_id
+
+    cfg = load_config(out.parent / "pairs.toml")
+    assert design_id(cfg.screening, genome_params(cfg.space, 1)) == made["pairs"][1]["screening"]["design_id"]
+
+
+def test_surrogate_pretrain(smoke):
+    proc, tmp = smoke("surrogate/pretrain.py")
+    summary = json.loads(ok(proc).stdout)
+    assert summary["designs"] == 6 and summary["grasps"] == 72 and "shipped" not in summary
+    assert set(summary["rank"]["prior_spearman"]) == {"cost", "closing"}
+    assert summary["rank"]["designs"] == 6
+    assert (tmp / "report" / "report.md").is_file() and (tmp / "pairs" / "registry" / "current.json").is_file()

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
 import re
+import subprocess
+import sys
+import textwrap
 from functools import cache
 from pathlib import Path
 
@@ -55,7 +59,9 @@ n_startup_trials = 2
 
 [surrogate]
 kind = "paper_linear"
-min_cv_r2 = "off"  # two tested designs a round: no surrogate earns a positive R^2; these test the machinery
+init = "none"      # a cold start: the shipped model was trained for other levels than these coarse ones
+update = "refit"
+gate = "off"       # two tested designs a round: no rank correlation is defined yet; these test the machinery
 
 [lab]
 repeats = 2
@@ -72,3 +78,48 @@ def write_campaign(folder: Path, name: str = "tiny", rounds: int = 2, seed: int 
     path = folder / f"{name}.toml"
     path.write_text(CONFIG.format(name=name, seed=seed, rounds=rounds, top=top, lab=lab))
     return path
+
+
+def counting_optimize(mp, calls: list) -> None:
+    """Wrap fem.optim.optimize.optimize (through ``mp.setattr``) so that every call records its run folder's name."""
+    import fem.optim.optimize
+
+    real = fem.optim.optimize.optimize
+
+    def counted(scene, x0, settings=None, out_dir=None, **kwargs):
+        calls.append(Path(out_dir).name)
+        return real(scene, x0, settings, out_dir=out_dir, **kwargs)
+
+    mp.setattr(fem.optim.optimize, "optimize", counted)
+
+
+KILLER = """
+import os, signal, sys
+from pathlib import Path
+import fem.optim.optimize
+from loop import cli
+
+real_save = fem.optim.optimize._Loop.save
+folders = []
+
+def save(self, path, *args, **kwargs):
+    real_save(self, path, *args, **kwargs)
+    name = Path(path).parent.name
+    if name not in folders:
+        folders.append(name)
+    if len(folders) == 2 and self.iteration == 2:
+        os.kill(os.getpid(), signal.SIGKILL)  # mid-TO of the second trial, its checkpoint at iteration 2 written
+
+fem.optim.optimize._Loop.save = save
+cli.COMMAND_MODULES = ("loop.commands.campaign",)
+sys.exit(cli.main(["campaign", "run", sys.argv[1], "--quiet"]))
+"""
+
+
+def run_killed(config: Path, folder: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    """``gripforge campaign run CONFIG`` in a child that SIGKILLs itself mid-TO of the second trial."""
+    script = folder / "killer.py"
+    script.write_text(textwrap.dedent(KILLER))
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, str(script), str(config)], env=env, cwd=folder, capture_output=True,
+                          text=True, timeout=timeout)

@@ -21,23 +21,14 @@ from loop.campaign.space import genome_from_trial
 from loop.campaign.state import CampaignPaths
 from loop.campaign.storage import full_study_name, open_storage, round_study_name
 from loop.design.cppn import Genome
-from tests.loop.campaign_helpers import ROOT, write_campaign
+from tests.loop.campaign_helpers import ROOT, counting_optimize, run_killed, write_campaign
 
 PNG = b"\x89PNG\r\n\x1a\n"
 TS = optuna.trial.TrialState
 COMMANDS = ("loop.commands.campaign",)
 
 
-def _counting(monkeypatch_or_mp, calls: list):
-    """Wrap fem.optim.optimize.optimize so that every call records its run folder's name."""
-    real = fem.optim.optimize.optimize
-
-    def counted(scene, x0, settings=None, out_dir=None, **kwargs):
-        calls.append(Path(out_dir).name)
-        return real(scene, x0, settings, out_dir=out_dir, **kwargs)
-
-    monkeypatch_or_mp.setattr(fem.optim.optimize, "optimize", counted)
-    return real
+_counting = counting_optimize
 
 
 def _study(cfg, k=None):
@@ -140,7 +131,8 @@ def test_a_finished_campaign_reruns_nothing_and_more_rounds_use_the_surrogate(ca
     more = load_config(tmp_path / "tiny.toml")
     run_campaign(more, log=None)
     rounds = CampaignPaths(more.campaign_dir).read_rounds()
-    assert rounds[2]["status"] == "done" and rounds[2]["scorer"] == {"kind": "surrogate", "version": "v1"}
+    assert rounds[2]["status"] == "done"
+    assert rounds[2]["scorer"] == {"kind": "surrogate", "version": "v1", "correction": None}
     r3 = _study(more, 3)
     assert sum(t.user_attrs.get("origin") == "seeded" for t in r3.get_trials()) == 6
     for t in _asked(r3):
@@ -210,36 +202,9 @@ def test_a_campaign_killed_during_a_trial_resumes_without_repeating_finished_wor
     assert len(CampaignPaths(cfg.campaign_dir).read_rounds()[0]["batch"]) == 2
 
 
-KILLER = """
-import os, signal, sys
-from pathlib import Path
-import fem.optim.optimize
-from loop import cli
-
-real_save = fem.optim.optimize._Loop.save
-folders = []
-
-def save(self, path, *args, **kwargs):
-    real_save(self, path, *args, **kwargs)
-    name = Path(path).parent.name
-    if name not in folders:
-        folders.append(name)
-    if len(folders) == 2 and self.iteration == 2:
-        os.kill(os.getpid(), signal.SIGKILL)  # mid-TO of the second trial, its checkpoint at iteration 2 written
-
-fem.optim.optimize._Loop.save = save
-cli.COMMAND_MODULES = ("loop.commands.campaign",)
-sys.exit(cli.main(["campaign", "run", sys.argv[1], "--quiet"]))
-"""
-
-
 def test_a_campaign_killed_by_sigkill_mid_round_resumes_and_tests_as_many_designs(tmp_path, monkeypatch, campaign):
     path = write_campaign(tmp_path, name="sigkill", rounds=1)
-    script = tmp_path / "killer.py"
-    script.write_text(textwrap.dedent(KILLER))
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, str(script), str(path)], env=env, cwd=tmp_path, capture_output=True,
-                          text=True, timeout=120)
+    proc = run_killed(path, tmp_path, timeout=120)
     assert proc.returncode == -9, proc.stderr[-2000:]
     cfg = load_config(path)
     running = _study(cfg, 1).get_trials(states=(TS.RUNNING,))
@@ -363,62 +328,3 @@ def test_a_trial_that_draws_the_genome_another_process_is_running_is_dropped_and
     assert any("drawing again" in line for line in lines)
 
 
-def test_the_gate_reads_the_current_models_r2_from_the_latest_retrain_that_rescored_it(campaign, tmp_path):
-    """A retrain that keeps v1 scores v1's recipe again on every design so far: that R^2, not v1's card's, counts."""
-    from dataclasses import replace
-
-    from loop.campaign.runner import Campaign
-    from surrogate.registry import Registry
-
-    cfg, _, _ = campaign
-    shutil.copytree(cfg.campaign_dir, tmp_path / cfg.name)
-    reg = Registry(tmp_path / cfg.name / "registry")
-    for v in reg.versions():
-        if v != "v1":
-            shutil.rmtree(reg.root / v)
-    card_r2 = reg.card("v1")["metrics"]["cv"]["r2"]
-    model, _ = reg.load("v1")
-    gated = Campaign(replace(cfg, out_root=tmp_path, surrogate=replace(cfg.surrogate, min_cv_r2=card_r2 - 0.5)),
-                     log=None)
-    assert gated.scoring.withheld("v1") is None  # v1's own card clears the floor
-    kept = reg.save(model, metrics={"cv": {"r2": card_r2 - 0.1}, "compared_with": "v1",
-                                    "current_cv": {"r2": card_r2 - 0.9}})  # a later retrain, v1 kept
-    assert gated.scoring.withheld("v1") == {"version": "v1", "cv_r2": round(card_r2 - 0.9, 4),
-                                     "min_cv_r2": card_r2 - 0.5, "cv_r2_from": kept}
-    reg.save(model, metrics={"cv": {"r2": 0.0}, "compared_with": "v9"})  # compared with another: no say on v1
-    assert gated.scoring.withheld("v1")["cv_r2_from"] == kept
-
-
-def test_a_surrogate_that_does_not_beat_the_mean_out_of_fold_leaves_the_round_to_the_prior(campaign, tmp_path):
-    from dataclasses import replace
-
-    from loop.campaign.runner import Campaign
-    from surrogate.registry import Registry
-
-    cfg, _, _ = campaign
-    shutil.copytree(cfg.campaign_dir, tmp_path / cfg.name)
-    r2 = Registry(tmp_path / cfg.name / "registry").card("v1")["metrics"]["cv"]["r2"]
-    gated = lambda floor: Campaign(replace(cfg, out_root=tmp_path, surrogate=replace(cfg.surrogate,  # noqa: E731
-                                                                                       min_cv_r2=floor)), log=None)
-    assert gated(None).scoring.withheld("v1") is None and gated(r2 - 1.0).scoring.withheld("v1") is None
-    assert gated(r2).scoring.withheld("v1") == {"version": "v1", "cv_r2": round(r2, 4), "min_cv_r2": r2,
-                                                 "cv_r2_from": "v1"}
-    scorer = gated(r2).scoring.round_scorer(3)
-    assert scorer.label == "prior:cost"
-    info = CampaignPaths(tmp_path / cfg.name).round(3)["scorer"]
-    assert info["kind"] == "prior" and info["withheld"]["version"] == "v1"
-
-
-def test_a_campaign_recorded_before_min_cv_r2_existed_resumes_only_without_the_gate(campaign, tmp_path):
-    from loop.campaign.state import check_config
-    from loop.errors import LoopError
-
-    cfg, _, _ = campaign
-    old = cfg.as_dict()
-    del old["surrogate"]["min_cv_r2"]  # as recorded before the key existed
-    check_config(old, cfg.as_dict())  # the fixture's config says "off": what those campaigns did
-    from dataclasses import replace
-
-    gated = replace(cfg, surrogate=replace(cfg.surrogate, min_cv_r2=0.0))
-    with pytest.raises(LoopError, match=r"surrogate\.min_cv_r2.*min_cv_r2 = \"off\""):
-        check_config(old, gated.as_dict())

@@ -93,7 +93,10 @@ def _replace(old, new):
 BAD = [
     (_prepend("colour = 'red'"), "unknown key(s) ['colour'] at the top level"),
     (_replace("rounds = 2", "rounds = 0"), "rounds must be a positive integer"),
-    (_replace('min_cv_r2 = "off"', 'min_cv_r2 = "none"'), 'surrogate.min_cv_r2 must be a number or "off"'),
+    (_replace('gate = "off"', 'gate = "r2"'), "surrogate.gate"),
+    (_replace('gate = "off"', 'min_cv_r2 = 0.0'), "surrogate.min_cv_r2 was replaced by the rank-correlation gate"),
+    (_replace('update = "refit"', 'update = "correct"'), 'surrogate.update = "correct" corrects a pretrained model'),
+    (_replace('init = "none"', 'init = "no/such/registry"'), "surrogate.init = 'no/such/registry'"),
     (_append("[acquisition]\nkind = 'pi'"), "acquisition.kind = 'pi'"),
     (_append("[acquisition]\nobjectives = ['cube']"), "acquisition.objectives name 'cube'"),
     (lambda t: _replace("[sampler]\n", "[sampler]\nkind = 'cmaes'\n")(t)
