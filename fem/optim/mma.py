@@ -85,10 +85,10 @@ _ASYMPTOTE_MAX = 10.0
 class MMA(Optimizer):
     """The method of moving asymptotes, one outer iteration per :meth:`step`.
 
+    Its problem (``n``, ``m``, ``xmin``, ``xmax``) is :class:`fem.optim.interface.Optimizer`'s; its settings:
+
     Parameters
     ----------
-    n, m, xmin, xmax
-        The problem's size and box (:class:`fem.optim.interface.Optimizer`).
     xtol : float, optional
         :meth:`minimize` stops (``"converged"``) when a step changes every variable by less than
         this; 0 disables. :meth:`step` does not use it.

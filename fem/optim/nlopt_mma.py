@@ -109,10 +109,10 @@ class _Evaluations:
 class NloptCCSA(Optimizer):
     """NLopt's LD_MMA or LD_CCSAQ with this project's settings and result type.
 
+    Its problem (``n``, ``m``, ``xmin``, ``xmax``) is :class:`fem.optim.interface.Optimizer`'s; its settings:
+
     Parameters
     ----------
-    n, m, xmin, xmax
-        The problem's size and box (:class:`fem.optim.interface.Optimizer`).
     algorithm : {"mma", "ccsaq"}
         NLopt's LD_MMA or LD_CCSAQ.
     xtol : float

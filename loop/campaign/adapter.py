@@ -40,7 +40,19 @@ PSEUDO_DESIGNS = 3.0
 
 @dataclass(frozen=True)
 class Correction:
-    """``mean -> a + b mean``, ``std -> c b std`` (:func:`fit_correction`); ``n`` designs behind it."""
+    """``mean -> a + b mean``, ``std -> c b std`` (:func:`fit_correction`).
+
+    Attributes
+    ----------
+    a : float
+        The offset :math:`a` (N).
+    b : float
+        The slope :math:`b` (dimensionless, never negative).
+    c : float
+        The interval scale :math:`c` (dimensionless).
+    n : int
+        The tested designs it was fitted on (0: the identity).
+    """
 
     a: float = 0.0
     b: float = 1.0

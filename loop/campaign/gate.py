@@ -57,7 +57,18 @@ def spearman(a: Sequence[float], b: Sequence[float]) -> float | None:
 
 @dataclass(frozen=True)
 class Belief:
-    """The starting belief: both rank correlations on held-out pretraining designs, worth ``weight`` designs."""
+    """The starting belief of the gate (module docstring).
+
+    Attributes
+    ----------
+    surrogate, prior : float
+        :math:`\rho^0_s` and :math:`\rho^0_p`: the surrogate's and the prior's rank correlation on
+        held-out pretraining designs.
+    weight : float
+        :math:`n_0`, what the belief is worth, in tested designs.
+    source : str
+        Where the belief comes from (the card, its data).
+    """
 
     surrogate: float
     prior: float
