@@ -168,17 +168,15 @@ class Settings:
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "optimize") -> Settings:
-        """Strictly build settings from a table; unknown keys are an error."""
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise FemError(f"unknown key(s) {unknown} in [{where}]; valid keys are {sorted(known)}")
-        values = dict(data)
-        for name in ("n", "move", "change_tol", "cost_tol", "stall_rel", "dual_ftol_rel", "A", "B", "E_id",
-                     "penalty_weight"):
-            if isinstance(values.get(name), int) and not isinstance(values.get(name), bool):
-                values[name] = float(values[name])
-        return cls(**values)
+        """Strictly build settings from a table (:class:`fem.config.ConfigTable`: unknown keys, wrong types
+        and non-finite numbers are errors naming the key; an integer is read as a float where one is due)."""
+        from fem.config import ConfigTable
+
+        table = ConfigTable(data, where, FemError)
+        fields = cls.__dataclass_fields__
+        table.check(set(fields))
+        kinds = {"float": float, "float | None": float, "int": int, "str": str}
+        return cls(**{name: table.get(name, kinds[str(f.type)]) for name, f in fields.items() if name in table.data})
 
     def as_dict(self) -> dict:
         return asdict(self)
