@@ -14,7 +14,9 @@
 
 The registry defaults to ``runs/surrogates`` (:mod:`loop.defaults`; a registry at
 ``./surrogates``, the default of earlier versions, is still used when ``runs/surrogates``
-does not exist, with a line saying so). Errors a user can cause (a path, a log file, a
+does not exist, with a line saying so). Where neither exists, ``predict`` uses the pretrained
+model shipped in the package (:mod:`surrogate.pretrained`), so it works on a fresh install.
+Errors a user can cause (a path, a log file, a
 parameter, a folder that cannot be written) print one line on stderr and exit with
 status 2; ``--json`` output is always valid JSON (a non-finite number is ``null``).
 """
@@ -34,14 +36,19 @@ DEFAULT_REGISTRY = under_runs("surrogates")
 LEGACY_REGISTRY = Path("surrogates")
 
 
-def _registry(args: argparse.Namespace) -> Path:
-    """``--registry``, or the default: ``runs/surrogates``, or an existing ``./surrogates`` of earlier versions."""
+def _registry(args: argparse.Namespace, shipped: bool = False) -> Path:
+    """``--registry``, or the default: ``runs/surrogates``, or an existing ``./surrogates`` of earlier versions;
+    with ``shipped`` (predict), the pretrained model of the package when neither exists."""
     if args.registry is not None:
         return Path(args.registry)
     if not DEFAULT_REGISTRY.exists() and LEGACY_REGISTRY.is_dir():
         print(f"registry: using ./{LEGACY_REGISTRY} (the default of earlier versions; the default is now "
               f"{DEFAULT_REGISTRY}: move it there, or pass --registry)", file=sys.stderr)
         return LEGACY_REGISTRY
+    if shipped and not DEFAULT_REGISTRY.exists():
+        from surrogate.pretrained import shipped_registry
+
+        return shipped_registry().root
     return DEFAULT_REGISTRY
 
 
@@ -135,8 +142,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
     objects = [o.strip() for o in args.objects.split(",") if o.strip()]
     if args.workers is not None and args.workers < 1:
         raise SurrogateError(f"--workers {args.workers}: give at least 1")
-    out = predict_designs(args.run_dirs, _registry(args), args.version, objects, args.cycle, args.vacuum_kPa,
-                          workers=args.workers)
+    out = predict_designs(args.run_dirs, _registry(args, shipped=True), args.version, objects, args.cycle,
+                          args.vacuum_kPa, workers=args.workers)
     if args.json:
         _print_json(out)
         return 0
@@ -210,7 +217,8 @@ def register(subparsers) -> None:
 
     q = sub.add_parser("predict", help="predicted retention force of run folders at the centre pose")
     q.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folder(s) written by gripforge optimize")
-    q.add_argument("--registry", help=f"registry folder (default {DEFAULT_REGISTRY})")
+    q.add_argument("--registry", help=f"registry folder (default {DEFAULT_REGISTRY}; where it does not "
+                   "exist, the shipped pretrained model)")
     q.add_argument("--version", help="model version (default: current)")
     q.add_argument("--objects", default=",".join(OBJECTS), help="comma-separated objects (default all)")
     q.add_argument("--cycle", type=int, default=0, help="gripper cycle count (default 0: fresh)")

@@ -93,6 +93,18 @@ def campaign_benchmark(tmp: Path) -> tuple:
                "--report", tmp / "report", "--closed", closed, "--open", opened), tmp / "report"
 
 
+def campaign_benchmark_surrogate(tmp: Path) -> tuple:
+    """The four arms as tiny one-round loops; (c) and (d) cold-started (the shipped model is for other levels)."""
+    arms = {"a": _tiny_loop(tmp / "a", "arm-a", True), "b": _tiny_loop(tmp / "b", "arm-b", False),
+            "c": _tiny_loop(tmp / "c", "arm-c", False), "d": _tiny_loop(tmp / "d", "arm-d", False)}
+    for arm, table in (("b", 'update = "none"'), ("c", 'update = "none"'), ("d", 'update = "refit"\ngate = "rank"')):
+        text = arms[arm].read_text().replace('update = "refit"\n', "").replace('gate = "off"', "")
+        arms[arm].write_text(text.replace('init = "none"', f'init = "none"\n{table}'))
+    return run("campaigns/benchmark_surrogate.py", "--seeds", "0,1", "--workers", "2", "--out", tmp / "runs",
+               "--report", tmp / "report", "--result", tmp / "result.json",
+               *[x for arm, path in arms.items() for x in (f"--{arm}", path)]), tmp
+
+
 def surrogate_make_dataset(tmp: Path) -> tuple:
     """From one finished baseline set of the miniature gripper (``--from-sets``), without the retraining step."""
     from loop.baseline.run import load_config, run_set
@@ -182,6 +194,7 @@ def surrogate_pretrain(tmp: Path) -> tuple:
 #: Every runnable script and its run, the longest first (they start in this order).
 SCRIPTS: dict[str, Callable[[Path], tuple]] = {
     "campaigns/benchmark.py": campaign_benchmark,
+    "campaigns/benchmark_surrogate.py": campaign_benchmark_surrogate,
     "surrogate/pretrain.py": surrogate_pretrain,
     "surrogate/make_pairs.py": surrogate_make_pairs,
     "surrogate/make_dataset.py": surrogate_make_dataset,
@@ -393,3 +406,22 @@ def test_surrogate_pretrain(smoke):
     assert set(summary["rank"]["prior_spearman"]) == {"cost", "closing"}
     assert summary["rank"]["designs"] == 6
     assert (tmp / "report" / "report.md").is_file() and (tmp / "pairs" / "registry" / "current.json").is_file()
+
+
+def test_campaign_benchmark_surrogate(smoke):
+    proc, tmp = smoke("campaigns/benchmark_surrogate.py")
+    printed = printed_json(proc)
+    result = json.loads((tmp / "result.json").read_text())
+    assert set(printed) == {"ratio_d_over_b", "ratio_d_over_a", "wins_d_over_b", "targets_met"}
+    assert result["seeds"] == [0, 1] and set(result["arms"]) == {"a", "b", "c", "d"}
+    for arm in result["arms"].values():
+        assert len(arm["best_force_N"]) == len(arm["holding"]) == len(arm["mto_iterations"]) == 2
+        assert all(n > 0 for n in arm["mto_iterations"])
+    for key in ("ratio_d_over_b", "ratio_d_over_a"):
+        assert set(result[key]) >= {"median", "geomean", "ci90"}
+        if result[key]["ci90"] is not None:
+            lo, hi = result[key]["ci90"]
+            assert lo <= result[key]["geomean"] <= hi
+    assert 0 <= result["wins_d_over_b"] <= 2
+    assert (tmp / "report" / "benchmark.md").is_file() and (tmp / "report" / "best_so_far.png").read_bytes()[:8] == PNG
+    assert len(list((tmp / "report").glob("*/rounds.json"))) == 8
