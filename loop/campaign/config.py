@@ -56,6 +56,8 @@ Every key, with its default (relative paths are relative to the config file)::
     gate = "rank"                  # "rank": the surrogate scores a round only while it ranks the tested designs
                                    # no worse than the prior (loop.campaign.gate); "off": whenever there is one
     belief_weight = 10.0           # the model card's offline rank correlations count as this many designs
+    data = []                      # refit: offline pairs (folders of experiments/surrogate/make_pairs.py) that
+                                   # join the campaign's own in every refit
     kind = "gradient_boosting"     # refit: paper_linear | gradient_boosting | deep_ensemble
     folds = 5
     metric = "rmse"
@@ -232,13 +234,15 @@ class SurrogateConfig:
     update: str = "refit"
     gate: str = "rank"
     belief_weight: float = 10.0
+    data: tuple[Path, ...] = ()
 
     def as_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "params": dict(self.params), "folds": self.folds, "metric": self.metric,
                 "min_gain": self.min_gain, "enabled": self.enabled,
                 "init": None if self.init is None else self.init.identity(), "update": self.update,
                 "gate": self.gate, "belief_weight": self.belief_weight,
-                **({"response": True} if self.response else {})}
+                **({"response": True} if self.response else {}),
+                **({"data": [str(p) for p in self.data]} if self.data else {})}
 
 
 @dataclass(frozen=True)
@@ -454,7 +458,7 @@ def _surrogate(top: ConfigTable, open_loop: bool, base: Path, screening: Fidelit
         raise t.fail("min_cv_r2", "was replaced by the rank-correlation gate: remove it (gate = \"rank\", the "
                                   "default, or gate = \"off\")")
     t.check({"kind", "params", "folds", "metric", "min_gain", "response", "init", "update", "gate",
-             "belief_weight"})
+             "belief_weight", "data"})
     kind = t.choice("kind", tuple(sorted(MODEL_KINDS)), "gradient_boosting")
     params = t.get("params", dict, {})
     folds = t.positive("folds", 5)
@@ -476,9 +480,23 @@ def _surrogate(top: ConfigTable, open_loop: bool, base: Path, screening: Fidelit
     belief_weight = t.get("belief_weight", float, 10.0)
     if belief_weight < 0:
         raise t.fail("belief_weight", f"must be >= 0 (designs), got {belief_weight}")
+    data = []
+    for i, entry in enumerate(t.get("data", list, [])):
+        folder = (base / entry).resolve() if isinstance(entry, str) else None
+        if folder is None or not (folder / "designs").is_dir() or not _pair_logs(folder):
+            raise t.fail("data", f"[{i}] = {entry!r}: give folders written by experiments/surrogate/make_pairs.py "
+                                 "(each with designs/ and logs/pairs/*.parquet), relative to the config file")
+        data.append(folder)
+    if data and update != "refit":
+        raise t.fail("data", f'joins the campaign\'s own pairs in a refit: set update = "refit" (it is {update!r})')
     return SurrogateConfig(kind, dict(params), folds, metric, min_gain, enabled=not open_loop,
                            response=t.get("response", bool, False), init=init, update=update, gate=gate,
-                           belief_weight=belief_weight)
+                           belief_weight=belief_weight, data=tuple(data))
+
+
+def _pair_logs(folder: Path) -> list[Path]:
+    """The pairs logs of a folder written by ``experiments/surrogate/make_pairs.py``."""
+    return sorted((folder / "logs" / "pairs").glob("*.parquet"))
 
 
 def _lab(top: ConfigTable, base: Path) -> LabConfig:

@@ -11,9 +11,10 @@ After the lab round ``k`` (``[surrogate] update``):
   tested designs);
 * ``refit``: a model is trained on every pair so far (:func:`surrogate.workflow.retrain`): the campaign's
   grasp logs with each tested design's id replaced by the id of the screening run it was promoted from
-  (``<campaign>/pairs/r<kk>.parquet``), so that it learns what the surrogate is asked, "which screening run
-  becomes a good tested gripper"; a retrain that trained on exactly these logs already (one that finished
-  before a kill) is reused;
+  (``<campaign>/pairs/pairs.parquet``), so that it learns what the surrogate is asked, "which screening run
+  becomes a good tested gripper", joined by the offline pairs of ``[surrogate] data`` (their logs, and their
+  run folders linked into ``<campaign>/archive``); a retrain that trained on exactly these logs already (one
+  that finished before a kill) is reused;
 * ``none``: the model stays as it is (a frozen surrogate).
 
 Every update records, in the round's ``surrogate`` entry of ``rounds.json``, the evidence the gate of the
@@ -155,7 +156,9 @@ class Retraining(CampaignPart):
             pairs = self.write_pairs()
         except (OSError, ValueError) as exc:
             return {"update": "refit", "error": f"the pairs log could not be written ({exc})"}
-        shas = {hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(pairs.glob("*.parquet"))}
+        sc = cfg.surrogate
+        logs = [pairs, *(folder / "logs" / "pairs" for folder in sc.data)]  # offline pairs join the campaign's
+        shas = {hashlib.sha256(p.read_bytes()).hexdigest() for folder in logs for p in sorted(folder.glob("*.parquet"))}
         reg = Registry(paths.registry, create=True)
         versions = reg.versions()
         if versions:  # trained on exactly these logs already (a retrain that finished before a kill)
@@ -164,13 +167,13 @@ class Retraining(CampaignPart):
                     (card.get("metrics") or {}).get("oof") is not None:
                 return {"update": "refit", "version": versions[-1], "current": reg.current(), "reused": True,
                         "promoted": reg.current() == versions[-1], "oof": card["metrics"]["oof"]}
-        sc = cfg.surrogate
         if sc.response:
             from loop.lab.response import ensure_responses
 
             ensure_responses(sorted(set(screening.values())), cfg.lab.virtual, cfg.lab.vacuum_kPa)
+        archive = self.joined_archive() if sc.data else paths.designs
         try:
-            out = retrain([pairs], paths.designs, paths.registry, kind=sc.kind, params=sc.params,
+            out = retrain(logs, archive, paths.registry, kind=sc.kind, params=sc.params,
                           n_folds=min(sc.folds, len(screening)), seed=cfg.seed + k, split="design",
                           metric=sc.metric, min_gain=sc.min_gain, response=sc.response, oof=True,
                           oof_before_cycle=cfg.lab.durability_cycles)
@@ -180,6 +183,19 @@ class Retraining(CampaignPart):
         return {"update": "refit", "version": current, "trained": out["version"], "promoted": out["promoted"],
                 "reason": out["reason"], "current": current, "report": paths.relative(out["report"]),
                 "oof": out["oof"]}
+
+    def joined_archive(self) -> Path:
+        """``<campaign>/archive``: links to the campaign's run folders and to those of ``[surrogate] data``."""
+        import os
+
+        archive = self.campaign.paths.root / "archive"
+        archive.mkdir(exist_ok=True)
+        for folder in (Path(self.campaign.paths.designs), *(d / "designs" for d in self.campaign.cfg.surrogate.data)):
+            for run in sorted(folder.iterdir()):
+                link = archive / run.name
+                if (run / "result.json").is_file() and not link.exists():  # the same name is the same run
+                    link.symlink_to(os.path.relpath(run.resolve(), archive))
+        return archive
 
     # --- the gate's evidence ----------------------------------------------------------------------
     def evidence(self, k: int, version: str, oof: dict | None) -> dict:

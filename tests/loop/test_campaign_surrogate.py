@@ -144,3 +144,31 @@ def test_a_campaign_with_init_killed_by_sigkill_resumes_repeating_nothing(traine
     (given / "v1" / CARD).write_text(json.dumps(card))
     with pytest.raises(LoopError):
         run_campaign(load_config(path), log=None)
+
+
+def test_offline_pairs_join_the_campaigns_own_in_a_refit(tmp_path):
+    from experiments.surrogate.make_pairs import main as make_pairs
+
+    offline = write_campaign(tmp_path / "offline", name="offline", rounds=1)
+    assert make_pairs(["--config", str(offline), "--out", str(tmp_path / "pairs"), "--genomes", "3", "--chunk", "3",
+                       "--no-response"]) == 0
+    path = write_campaign(tmp_path, name="joined", rounds=2)
+    path.write_text(path.read_text().replace('update = "refit"', 'update = "refit"\ndata = ["pairs"]'))
+    cfg = load_config(path)
+    assert cfg.surrogate.data == ((tmp_path / "pairs").resolve(),)
+    run_campaign(cfg, log=None)
+    paths = CampaignPaths(cfg.campaign_dir)
+    refit = paths.read_rounds()[1]["surrogate"]
+    card = Registry(paths.registry).card(refit["trained"])
+    offline_ids = {e["screening"]["design_id"] for e in json.loads((tmp_path / "pairs" / "pairs.json").read_text())
+                   ["pairs"]}
+    assert card["data"]["designs"] == 4 + 3 and offline_ids <= set(card["data"]["design_ids"])
+    assert refit["designs"] == 4  # the gate's evidence is the campaign's own tested designs only
+    bad = path.read_text().replace('data = ["pairs"]', 'data = ["nowhere"]')
+    path.write_text(bad)
+    with pytest.raises(LoopError, match=r"surrogate\.data \[0\] = 'nowhere'"):
+        load_config(path)
+    path.write_text(bad.replace('data = ["nowhere"]', 'data = ["pairs"]').replace('update = "refit"',
+                                                                                   'update = "none"'))
+    with pytest.raises(LoopError, match=r'surrogate\.data joins .* set update = "refit"'):
+        load_config(path)
