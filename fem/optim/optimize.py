@@ -175,7 +175,7 @@ class Settings:
         table = ConfigTable(data, where, FemError)
         fields = cls.__dataclass_fields__
         table.check(set(fields))
-        kinds = {"float": float, "float | None": float, "int": int, "str": str}
+        kinds = {"float": float, "float | None": (float, type(None)), "int": int, "str": str}  # None: from JSON
         return cls(**{name: table.get(name, kinds[str(f.type)]) for name, f in fields.items() if name in table.data})
 
     def as_dict(self) -> dict:

@@ -77,7 +77,8 @@ class Retraining(CampaignPart):
             except Exception as exc:  # noqa: BLE001 - recorded and printed; the gate then keeps to the prior
                 info["evidence_error"] = f"{type(exc).__name__}: {exc}"
         info.pop("oof", None)
-        info["seconds"] = round(time.perf_counter() - t0, 3)
+        if "skipped" not in info:
+            info["seconds"] = round(time.perf_counter() - t0, 3)
         self._say(k, info)
         return self.campaign.paths.update_round(k, surrogate=info, status="done")
 

@@ -61,7 +61,7 @@ def test_a_two_round_campaign_finishes_with_its_designs_tested(campaign):
     batches = [r["batch"] for r in rounds]
     assert [len(b) for b in batches] == [2, 2] and len(set(batches[0] + batches[1])) == 4
     assert all(d.startswith("full-") for b in batches for d in b)
-    assert rounds[0]["scorer"] == {"kind": "prior", "prior": "cost"}
+    assert rounds[0]["scorer"] == {"kind": "prior", "prior": "cost", "reason": "no surrogate yet"}
     assert all(set(r["measured"]) == set(r["batch"]) for r in rounds)
     # 3 screening trials and 2 promotions per round, each optimised once, each its own folder
     assert len(calls) == 10 and len(set(calls)) == 10
