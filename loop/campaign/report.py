@@ -9,7 +9,7 @@ With ``trials=True`` each round also lists its screening trials' scores.
 
 What a score is depends on the round's scorer:
 
-* the **prior** (before a surrogate exists, or while it is withheld): not a
+* the **prior** (before a surrogate exists, or while the rank gate withholds it): not a
   force but a TO result, in its own units: ``-cost``, the negative final TO
   cost (``mm/mJ`` for the paper's costs with ``n = 1``, ``mm/mJ^(1/n)``
   otherwise; ``mJ`` for compliance), or ``closing``, the closing

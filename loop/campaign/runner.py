@@ -1,9 +1,10 @@
-"""The closed loop: rounds of Optuna trials, promotion, a lab batch, import and retraining.
+"""The closed loop: rounds of Optuna trials, promotion, a lab batch, import and the surrogate's update.
 
 One round ``k``:
 
-1. **Scorer.** The registry's current surrogate (or, before one exists, the
-   prior of :mod:`loop.campaign.acquisition`) is fixed for the round and
+1. **Scorer.** The registry's current surrogate (round 1: the ``init`` model), or the
+   prior of :mod:`loop.campaign.acquisition` while the rank gate withholds it or no
+   surrogate exists (:mod:`loop.campaign.scoring`), is fixed for the round and
    recorded (``rounds.json``), so a resumed round scores as it began.
 2. **Study.** Round ``k`` has its own study ``<name>/r<kk>`` whose objective
    is that scorer. From round 2 on it is seeded once with every finished trial
@@ -20,12 +21,14 @@ One round ``k``:
    rejects, or a design whose TO failed, is a failed trial with ``final = True``
    (it counts as done and is not re-asked).
 4. **Promotion.** The best ``promote`` trials (Pareto rank, then the first
-   objective) are optimised again at the full level and scored; each becomes a
+   objective) are optimised again at the full level and scored (a model trained
+   on screening/full pairs gives each its screening run's score); each becomes a
    trial of ``<name>/full`` (``origin = 'promoted'``).
 5. **Batch.** ``designs_per_round`` promoted designs, not tested before, by
    greedy max-min distance (:mod:`loop.campaign.selection`).
-6. **Lab, import, retrain** (:mod:`loop.campaign.labround`,
-   :func:`surrogate.workflow.retrain` on the campaign's store and archive).
+6. **Lab, import, update** (:mod:`loop.campaign.labround`,
+   :mod:`loop.campaign.retraining`: the correction of a frozen model, or a refit on
+   the campaign's screening/full pairs, and the evidence the next round's gate reads).
 
 :class:`Campaign` runs the rounds (this module: start, the record for workers,
 lab and import); its parts do the steps, each behind the interface
