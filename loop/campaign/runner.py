@@ -278,23 +278,6 @@ class Campaign:
                 rec = self.retraining.retrain(k)
         return True
 
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
     # --- lab and import --------------------------------------------------------------------
     def lab(self, k: int, rec: dict) -> dict | None:
         """Write the plan and get the logs (virtual lab, or the rig's inbox); None while waiting."""
@@ -329,8 +312,6 @@ class Campaign:
         self.say(f"  round {k}: imported {report['added']} grasp(s); best measured {first} "
                  f"{'-' if best is None else f'{best:.4g} N'}")
         return self.paths.update_round(k, **{"import": report, "measured": measured, "status": "imported"})
-
-
 
 
 def campaign_folder(path: str | Path) -> CampaignPaths:
