@@ -160,7 +160,8 @@ class Worker(Campaign):
         version = info["version"]
         if fetch_folder(self.artifact_store, info["artifact"], self.paths.registry / version, marker="model.json"):
             self.say(f"  surrogate {version}: fetched from the artifact store")
-        return SurrogateScorer(self.paths.registry, version, self.cfg.acquisition, self.cfg.lab, info.get("best"))
+        return SurrogateScorer(self.paths.registry, version, self.cfg.acquisition, self.cfg.lab, info.get("best"),
+                               info.get("correction"))
 
     def run(self) -> WorkerResult:  # type: ignore[override]
         """Evaluate trials until the coordinator publishes ``done``."""
