@@ -6,7 +6,8 @@ Its card's ``fidelity_pair`` holds the :func:`level_key` of both levels:
 
 * ``scene_content_sha256``: the SHA-256 of the resolved scene (its dict as JSON with sorted keys, so a
   comment or the file's path does not matter, but every number, material, support and pressure model does);
-* ``settings``: every optimiser setting that changes the design (all of them but ``checkpoint_every``).
+* ``settings``: every optimiser setting that changes the design (all of them but ``checkpoint_every`` and
+  ``seed``, which is only recorded).
 
 :func:`run_folder_key` reads the same key from a run folder's ``config.json``, so a screening folder can
 be checked against the card before it is scored (:func:`check_run_folder`).
@@ -24,8 +25,9 @@ from surrogate.errors import SurrogateError
 
 __all__ = ["NEUTRAL_SETTINGS", "check_run_folder", "key_differences", "level_key", "run_folder_key"]
 
-#: Optimiser settings that do not change the design an optimisation ends with.
-NEUTRAL_SETTINGS = ("checkpoint_every",)
+#: Optimiser settings that do not change the design an optimisation ends with (the seed is only recorded: the
+#: optimisation draws no random numbers).
+NEUTRAL_SETTINGS = ("checkpoint_every", "seed")
 
 
 def level_key(scene: Mapping[str, Any], settings: Mapping[str, Any]) -> dict[str, Any]:

@@ -90,6 +90,10 @@ def test_a_belief_that_favours_the_prior_leaves_round_one_to_the_prior(trained, 
 def test_a_model_trained_for_other_levels_is_refused_naming_the_setting(trained, tmp_path):
     given = _pair_registry(trained, tmp_path)
     path = _warm(tmp_path, str(given))
+    reseeded = path.read_text().replace("seed = 3", "seed = 9")  # the seed is recorded, it changes no design
+    assert reseeded != path.read_text()
+    path.write_text(reseeded)
+    assert load_config(path).screening.settings.seed == 9
     path.write_text(path.read_text().replace("[fidelity.full]\nscene = \"full.toml\"\nmax_iter = 3",
                                              "[fidelity.full]\nscene = \"full.toml\"\nmax_iter = 4"))
     with pytest.raises(LoopError, match=r"surrogate\.init = .*full\.settings\.max_iter \(3 in the model's card, 4"):
