@@ -9,7 +9,7 @@ imports neither at the top, so a fresh process starts reading at once.
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from surrogate.dataset import CENTRE_POSE, query_dataset, read_query_design
@@ -25,13 +25,15 @@ __all__ = ["predict_designs"]
 
 def predict_designs(run_dirs: Sequence[str | Path], registry_root: str | Path, version: str | None = None,
                     objects: Sequence[str] = OBJECTS, cycle: int = 0, vacuum_kPa: float | None = None,
-                    workers: int | None = None) -> dict:
+                    workers: int | None = None,
+                    prepare: Callable[[Sequence[Path], FeatureSpec], None] | None = None) -> dict:
     """Mean and std of the retention force of each design and object at the centre pose.
 
     ``vacuum_kPa`` defaults to the median vacuum of the model's training grasps. A model trained on
     screening/full pairs (its card has ``fidelity_pair``) predicts the force of the design that promotion
-    makes of a screening run, and refuses a run folder of other settings (:mod:`surrogate.pairs`). The
-    run folders are read
+    makes of a screening run, and refuses a run folder of other settings (:mod:`surrogate.pairs`).
+    ``prepare(run_dirs, spec)``, when given, runs after those checks and before the folders are read (the
+    command writes a response model's ``response.json`` there). The run folders are read
     (and a response model's contact features computed) by ``workers`` processes (default: every CPU;
     :func:`surrogate.parallel.background_map`) while the model loads.
     """
@@ -51,6 +53,8 @@ def predict_designs(run_dirs: Sequence[str | Path], registry_root: str | Path, v
         vacuum_kPa = float((card.get("data") or {}).get("vacuum_kPa_median") or -60.0)
     for p in run_dirs:  # a model trained on screening/full pairs answers for its screening runs only
         check_run_folder(card, p)
+    if prepare is not None:  # the caller writes what the features need (the CLI: the actuated response)
+        prepare([Path(p) for p in run_dirs], spec)
     read = functools.partial(read_query_design, spec=spec, objects=tuple(objects), pose=CENTRE_POSE)
     with background_map(read, [Path(p) for p in run_dirs], workers) as results:
         model, card = registry.load(version)

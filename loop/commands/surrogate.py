@@ -135,6 +135,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_responses(run_dirs: list[Path], spec) -> None:
+    """Write the actuated response a response model reads, where a run folder lacks it (one line on stderr)."""
+    if not spec.response:
+        return
+    from loop.lab.response import ensure_responses
+
+    written = ensure_responses(run_dirs)
+    if written:
+        print(f"actuated response written for {written} design(s) (the model's response features)", file=sys.stderr)
+
+
 def cmd_predict(args: argparse.Namespace) -> int:
     from surrogate.errors import SurrogateError
     from surrogate.predict import predict_designs
@@ -143,7 +154,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         raise SurrogateError(f"--workers {args.workers}: give at least 1")
     out = predict_designs(args.run_dirs, _registry(args, shipped=True), args.version, objects, args.cycle,
-                          args.vacuum_kPa, workers=args.workers)
+                          args.vacuum_kPa, workers=args.workers, prepare=_write_responses)
     if args.json:
         _print_json(out)
         return 0
