@@ -34,6 +34,7 @@ Steps
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -41,6 +42,7 @@ import sys
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -171,13 +173,17 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     entries: list[dict[str, Any]] = []
     rows, t_lab = 0, 0.0
-    with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
+    # one worker: in this process; more: spawned processes (a fork of a process with threads may deadlock)
+    pool = ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) if args.workers > 1 else None
+    with pool or contextlib.nullcontext():
         for c0 in range(args.first, args.first + args.genomes, args.chunk):
             chunk = range(c0, min(c0 + args.chunk, args.first + args.genomes))
-            futures = [pool.submit(optimise_pair, args.config, str(out), g) for g in chunk]
+            if pool is None:
+                results = (optimise_pair(args.config, str(out), g) for g in chunk)
+            else:
+                results = (f.result() for f in [pool.submit(optimise_pair, args.config, str(out), g) for g in chunk])
             part = []
-            for fut in futures:
-                e = fut.result()
+            for e in results:
                 part.append(e)
                 state = "/".join(str((e.get(k) or {}).get("status", "-")) for k in ("screening", "full"))
                 print(f"[{len(entries) + len(part)}/{args.genomes}] genome {e['genome']}: {state} "
