@@ -81,6 +81,7 @@ n_startup_trials = 4
 
 [surrogate]
 kind = "paper_linear"
+init = "none"  # a cold start: the shipped model was trained for other levels than this coarse one
 """
 
 
