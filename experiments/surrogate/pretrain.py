@@ -41,10 +41,11 @@ from experiments.surrogate.make_pairs import CONFIG  # noqa: E402
 
 def rank_metrics(pairs: Path, oof: dict, objective: str = "sphere") -> dict:
     """Step 2: Spearman's rho of the out-of-fold force and of both priors against the measured force."""
+    import pyarrow.parquet as pq
+
     from loop.campaign.acquisition import prior_value
     from loop.campaign.evaluate import read_result
     from loop.campaign.gate import spearman
-    import pyarrow.parquet as pq
 
     rows = [r for f in sorted((pairs / "logs" / "pairs").glob("*.parquet")) for r in pq.read_table(f).to_pylist()]
     forces: dict[str, list[float]] = {}

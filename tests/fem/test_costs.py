@@ -208,7 +208,8 @@ def test_bad_A_or_B_fails_before_any_solve(name: str, bad: float, no_solves) -> 
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf"), True])
 def test_bad_penalty_weight_fails_naming_it(bad: float, no_solves) -> None:
-    with pytest.raises(FemError, match=r"penalty_weight (must be (a positive number|float)|= (nan|inf) is not a finite number)"):
+    message = r"penalty_weight (must be (a positive number|float)|= (nan|inf) is not a finite number)"
+    with pytest.raises(FemError, match=message):
         Settings.from_dict({"cost": "lin", "penalty_weight": bad})
 
 

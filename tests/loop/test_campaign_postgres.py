@@ -473,7 +473,8 @@ def test_a_coordinator_and_three_workers_finish_a_campaign_though_one_worker_is_
     rounds = CampaignPaths(cfg.campaign_dir).read_rounds()
     assert [r["status"] for r in rounds] == ["done", "done"]
     assert [len(r["batch"]) for r in rounds] == [len(r["batch"]) for r in single_rounds] == [4, 4]
-    assert rounds[1]["scorer"] == single_rounds[1]["scorer"] == {"kind": "surrogate", "version": "v1"}
+    assert rounds[1]["scorer"] == single_rounds[1]["scorer"] == {"kind": "surrogate", "version": "v1",
+                                                                 "correction": None}
     record = read_record(storage, name)
     assert record["state"] == "done" and "v1" in record["registry"]
     if password:  # never written: not in a file, a log, the record or a trial
