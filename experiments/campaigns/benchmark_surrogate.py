@@ -154,10 +154,11 @@ def markdown(summary: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--seeds", default="100-109")
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--out", default=str(ROOT / "runs" / "surrogate-bench"))
-    parser.add_argument("--report", default=str(HERE / "benchmark-surrogate"))
+    parser.add_argument("--seeds", default="100-109", help="paired seeds: 'LO-HI' or a comma list (default 100-109)")
+    parser.add_argument("--workers", type=int, default=2, help="campaigns run at once (one BLAS thread each)")
+    parser.add_argument("--out", default=str(ROOT / "runs" / "surrogate-bench"), help="the campaigns' folder")
+    parser.add_argument("--report", default=str(HERE / "benchmark-surrogate"),
+                        help="report, figure and each campaign's rounds.json")
     parser.add_argument("--result", default=str(RESULT), help="the JSON result file")
     for arm in ARMS:
         parser.add_argument(f"--{arm}", default=str(CONFIGS[arm]), help=f"config of arm ({arm}), {ARMS[arm]}")
