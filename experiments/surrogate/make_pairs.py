@@ -125,16 +125,11 @@ def gripforge(*args: str) -> None:
 
 def relabel(full_log: Path, pairs_log: Path, screening_of: dict[str, str]) -> int:
     """Step 4: ``full_log`` with each full design id replaced by its screening design's id; rows written."""
-    import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from fem.output.io import atomic_write_with
+    from loop.lab.store import write_relabelled
 
-    table = pq.read_table(full_log)
-    ids = [screening_of[d] for d in table.column("design_id").to_pylist()]
-    table = table.set_column(table.schema.get_field_index("design_id"), "design_id", pa.array(ids, pa.string()))
-    atomic_write_with(pairs_log, lambda path: pq.write_table(table, path))
-    return table.num_rows
+    return write_relabelled(pq.read_table(full_log), screening_of, pairs_log)
 
 
 def lab_chunk(out: Path, name: str, part: list[dict[str, Any]], seed: int) -> int:

@@ -71,12 +71,12 @@ class Retraining(CampaignPart):
             info = self.fit(k)
         else:
             info = {"update": sc.update, "version": self.current()}
+        oof = info.pop("oof", None)
         if sc.enabled and "error" not in info and "skipped" not in info and info.get("version"):
             try:
-                info.update(self.evidence(k, info["version"], info.pop("oof", None)))
+                info.update(self.evidence(k, info["version"], oof))
             except Exception as exc:  # noqa: BLE001 - recorded and printed; the gate then keeps to the prior
                 info["evidence_error"] = f"{type(exc).__name__}: {exc}"
-        info.pop("oof", None)
         if "skipped" not in info:
             info["seconds"] = round(time.perf_counter() - t0, 3)
         self._say(k, info)
@@ -121,22 +121,12 @@ class Retraining(CampaignPart):
 
     def write_pairs(self) -> Path:
         """The campaign's logs with each tested design relabelled by its screening run (``pairs/``)."""
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
-        from fem.output.io import atomic_write_with
-        from loop.lab.store import LogStore
+        from loop.lab.store import LogStore, write_relabelled
 
         folder = self.campaign.paths.root / "pairs"
         folder.mkdir(parents=True, exist_ok=True)
         screening = {d: p.name for d, p in self.screening_runs().items()}
-        table = LogStore(self.campaign.paths.store).read()
-        ids = table.column("design_id").to_pylist()
-        keep = [i for i, d in enumerate(ids) if d in screening]
-        table = table.take(pa.array(keep, pa.int64()))
-        relabelled = pa.array([screening[d] for d in table.column("design_id").to_pylist()], pa.string())
-        table = table.set_column(table.schema.get_field_index("design_id"), "design_id", relabelled)
-        atomic_write_with(folder / "pairs.parquet", lambda path: pq.write_table(table, path))
+        write_relabelled(LogStore(self.campaign.paths.store).read(), screening, folder / "pairs.parquet")
         return folder
 
     # --- refit ----------------------------------------------------------------------------------

@@ -78,7 +78,7 @@ from loop.lab.schema import (
     validate_rows,
 )
 
-__all__ = ["FileReport", "ImportReport", "LogStore"]
+__all__ = ["FileReport", "ImportReport", "LogStore", "write_relabelled"]
 
 STORE_FORMAT = "gripforge.logstore/1"
 
@@ -511,4 +511,21 @@ class LogStore:
         return atomic_write_json(self.root / "manifest.json", {
             "format": STORE_FORMAT, "schema": SCHEMA_NAME, "rows": total, "parts": parts,
             "quarantine": [f"quarantine/{q}" for q in quarantine]})
+
+
+def write_relabelled(table: pa.Table, new_ids: dict[str, str], path: str | Path) -> int:
+    """Write the rows of ``table`` whose design is a key of ``new_ids``, each design id replaced by its value,
+    atomically to the Parquet file ``path``; how many rows.
+
+    How a campaign's grasps of promoted designs become screening/full pairs: the same grasps, labelled with the
+    screening run each design was promoted from.
+    """
+    from fem.output.io import atomic_write_with
+
+    ids = table.column("design_id").to_pylist()
+    table = table.take(pa.array([i for i, d in enumerate(ids) if d in new_ids], pa.int64()))
+    relabelled = pa.array([new_ids[d] for d in table.column("design_id").to_pylist()], pa.string())
+    table = table.set_column(table.schema.get_field_index("design_id"), "design_id", relabelled)
+    atomic_write_with(path, lambda tmp: pq.write_table(table, tmp))
+    return table.num_rows
 
