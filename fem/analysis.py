@@ -41,7 +41,7 @@ from fem.physics.darcy import coupling_matrix, element_quadratic
 from fem.physics.elements import ElementMatrices
 from fem.physics.filters import DensityFilter
 from fem.scene import COMPONENTS, Scene
-from fem.solve import SolveInfo, make_solver, rigid_body_modes
+from fem.solve import GridDofs, SolveInfo, make_solver, rigid_body_modes
 
 #: Names of the functions whose gradients :meth:`Model.evaluate` can return.
 FUNCTIONS = ("strain_energy", "output_displacement", "energy_loss", "volume")
@@ -151,14 +151,16 @@ class Model:
         self._elastic_option = elastic_solver if elastic_solver is not None else scene.elastic_solver
         modes = rigid_body_modes(g.node_coords)[self.free_u]
         self._modes = modes
-        self.elastic_solver = make_solver(self._elastic_option, modes, "elasticity.solver")
+        self._grid_dofs = {"elastic": GridDofs(g.shape, g.dim, self.free_u)}
+        self.elastic_solver = make_solver(self._elastic_option, modes, "elasticity.solver", self._grid_dofs["elastic"])
         self.darcy = scene.darcy
         if self.darcy is not None:
             self.pressure_assembler = assembler(
                 g.element_nodes, g.n_nodes, self.free_p, [self.elements.conductance, self.elements.drainage]
             )
             self._pressure_option = pressure_solver if pressure_solver is not None else scene.pressure_solver
-            self.pressure_solver = make_solver(self._pressure_option, None, "darcy.solver")
+            self._grid_dofs["pressure"] = GridDofs(g.shape, 1, self.free_p)
+            self.pressure_solver = make_solver(self._pressure_option, None, "darcy.solver", self._grid_dofs["pressure"])
             self.T = coupling_matrix(g.element_dofs, g.element_nodes, g.n_dofs, g.n_nodes, self.elements.coupling)
             self.T_t = self.T.T.tocsr()
         self._last_u: np.ndarray | None = None
@@ -317,7 +319,7 @@ class Model:
         cols = rhs[:, None] if rhs.ndim == 1 else rhs
         xs, infos = [], []
         for j in range(cols.shape[1]):
-            solver = make_solver(option, self._modes if which == "elastic" else None)
+            solver = make_solver(option, self._modes if which == "elastic" else None, grid_dofs=self._grid_dofs[which])
             solver.prepare(A)
             xj, info = solver.solve(cols[:, j])
             xs.append(xj)

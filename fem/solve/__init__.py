@@ -14,6 +14,14 @@ Backends
     near-nullspace. Options: ``tol`` (1e-8), ``maxiter`` (500), ``strength``
     (('symmetric', {'theta': 0.0})), ``reuse`` ('never' | 'always' | 'auto'),
     ``rebuild_factor`` (1.5), ``max_coarse`` (1000).
+``'mg'``
+    Geometric multigrid-preconditioned CG on the scene's structured grid
+    (:mod:`fem.solve.multigrid`): Galerkin coarse levels by linear interpolation,
+    Chebyshev-Jacobi smoothing, a factorised coarsest level. Options: ``tol``
+    (1e-8, relative residual), ``maxiter`` (300), ``coarse_max`` (20000 dofs on the
+    coarsest level), ``levels`` (0: by ``coarse_max``), ``degree`` (2 smoothing
+    steps), ``smoothing_ratio`` (10), ``reuse`` ('never' | 'always' | 'auto'),
+    ``rebuild_factor`` (1.5).
 ``'auto'``
     ``'direct'`` (the robust choice for every design the optimiser visits).
 """
@@ -26,22 +34,34 @@ from fem.errors import FemError
 from fem.solve.amg import AMGSolver, rigid_body_modes
 from fem.solve.base import LinearSolver, SolveInfo, SolverOption, check_kwargs, parse_option
 from fem.solve.direct import DirectSolver
+from fem.solve.multigrid import MultigridSolver
+from fem.solve.transfer import GridDofs
 
-__all__ = ["AMGSolver", "DirectSolver", "LinearSolver", "SolveInfo", "SolverOption", "make_solver",
-           "rigid_body_modes"]
+__all__ = ["AMGSolver", "DirectSolver", "GridDofs", "LinearSolver", "MultigridSolver", "SolveInfo", "SolverOption",
+           "make_solver", "rigid_body_modes"]
 
 _DIRECT_DEFAULTS = {"backend": "auto", "tol": 1e-10, "precision": "auto", "refine_tol": 1e-8, "max_refine": 6,
                     "polish": 3, "retry_single": 10}
 _AMG_DEFAULTS = {"tol": 1e-8, "maxiter": 500, "strength": ("symmetric", {"theta": 0.0}), "reuse": "auto",
                  "rebuild_factor": 1.5, "max_coarse": 1000}
+_MG_DEFAULTS = {"tol": 1e-8, "maxiter": 300, "coarse_max": 20_000, "levels": 0, "degree": 2, "smoothing_ratio": 10.0,
+                "reuse": "never", "rebuild_factor": 1.5}
 
 
 def make_solver(option: SolverOption, near_nullspace: np.ndarray | None = None,
-                field: str = "solver") -> LinearSolver:
-    """Build a backend from ``'name'`` or ``('name', {kwargs})``."""
+                field: str = "solver", grid_dofs: GridDofs | None = None) -> LinearSolver:
+    """Build a backend from ``'name'`` or ``('name', {kwargs})``.
+
+    ``grid_dofs`` (the structured grid and free dofs of the system) is what ``'mg'`` coarsens.
+    """
     name, kwargs = parse_option(option, field)
     if name in ("direct", "auto"):
         return DirectSolver(**check_kwargs(kwargs, _DIRECT_DEFAULTS, f"{field} 'direct'"))
     if name == "amg":
         return AMGSolver(near_nullspace=near_nullspace, **check_kwargs(kwargs, _AMG_DEFAULTS, f"{field} 'amg'"))
-    raise FemError(f"{field}: unknown solver {name!r}; choose 'direct', 'amg' or 'auto'")
+    if name == "mg":
+        options = check_kwargs(kwargs, _MG_DEFAULTS, f"{field} 'mg'")
+        if grid_dofs is None:
+            raise FemError(f"{field}: the 'mg' solver needs the system's structured grid; use 'direct' or 'amg' here")
+        return MultigridSolver(grid_dofs, **options)
+    raise FemError(f"{field}: unknown solver {name!r}; choose 'direct', 'mg', 'amg' or 'auto'")

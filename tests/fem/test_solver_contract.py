@@ -35,7 +35,17 @@ from fem.errors import FemError
 from fem.mesh.grid import Grid
 from fem.physics.assembly import PatternAssembler
 from fem.physics.elements import ElementMatrices
-from fem.solve import AMGSolver, DirectSolver, LinearSolver, SolveInfo, make_solver, pardiso, rigid_body_modes
+from fem.solve import (
+    AMGSolver,
+    DirectSolver,
+    GridDofs,
+    LinearSolver,
+    MultigridSolver,
+    SolveInfo,
+    make_solver,
+    pardiso,
+    rigid_body_modes,
+)
 from fem.solve.refine import block_pcg
 
 
@@ -74,6 +84,8 @@ VARIANTS: dict[str, list[tuple[str, dict]]] = {
     ],
     # a hierarchy of several levels on these small matrices (the default max_coarse makes one level)
     "amg": [("multilevel", {"max_coarse": 30})],
+    # three levels on these small grids (the default coarse_max factorises the fine level)
+    "mg": [("multilevel", {"coarse_max": 20}), ("reused", {"coarse_max": 20, "reuse": "always"})],
 }
 
 BACKENDS = [(name, {}, name) for name in registered_names()]
@@ -81,10 +93,10 @@ BACKENDS += [(name, kw, f"{name}-{label}") for name, variants in VARIANTS.items(
 
 
 def _kind(solver: LinearSolver) -> str:
-    """'pardiso', 'superlu' or 'amg': what decides the behaviour on a bad matrix."""
+    """'pardiso', 'superlu', 'amg' or 'mg': what decides the behaviour on a bad matrix."""
     if isinstance(solver, DirectSolver):
         return solver.backend
-    return solver.name
+    return type(solver).name
 
 
 def _stated_accuracy(solver: LinearSolver, A, x: np.ndarray, b: np.ndarray) -> float:
@@ -93,7 +105,7 @@ def _stated_accuracy(solver: LinearSolver, A, x: np.ndarray, b: np.ndarray) -> f
     if isinstance(solver, DirectSolver):  # normwise backward error ||r|| / (||A||_inf ||x|| + ||b||), inf norms
         norm_a = abs(A).sum(axis=1).max()
         return float(np.max(np.abs(r).max(axis=0) / (norm_a * np.abs(x).max(axis=0) + np.abs(b).max(axis=0))))
-    if isinstance(solver, AMGSolver):
+    if isinstance(solver, (AMGSolver, MultigridSolver)):
         return _relative_residual(A, x, b)
     raise AssertionError(f"{type(solver).__name__}: state here which accuracy measure its tol bounds")
 
@@ -106,8 +118,8 @@ def _relative_residual(A, x: np.ndarray, b: np.ndarray) -> float:
 class System:
     """A sparse SPD matrix with its near-nullspace, a dense copy and its condition number."""
 
-    def __init__(self, name: str, A: sp.csr_matrix, near_nullspace: np.ndarray | None) -> None:
-        self.name, self.A, self.B = name, A, near_nullspace
+    def __init__(self, name: str, A: sp.csr_matrix, near_nullspace: np.ndarray | None, dofs: GridDofs) -> None:
+        self.name, self.A, self.B, self.dofs = name, A, near_nullspace, dofs
         self.dense = A.toarray()
         self.cond = float(np.linalg.cond(self.dense))
         self.n = A.shape[0]
@@ -122,40 +134,42 @@ def _clamped(grid: Grid, per_node: int) -> np.ndarray:
     return free
 
 
-def elasticity(floating: bool = False) -> tuple[sp.csr_matrix, np.ndarray]:
+def elasticity(floating: bool = False) -> tuple[sp.csr_matrix, np.ndarray, GridDofs]:
     """A 6 x 3 x 3 hex stiffness, densities 1e-3 + U^3 (SIMP-like contrast), clamped at x = 0 unless floating."""
     grid = Grid((6, 3, 3), (1.0, 1.0, 1.0))
     ke = ElementMatrices(grid.h, 0.3, "solid").stiffness
     free = np.ones(grid.n_dofs, dtype=bool) if floating else _clamped(grid, 3)
     density = 1e-3 + np.random.default_rng(0).random(grid.n_elements) ** 3
     A = PatternAssembler(grid.element_dofs, grid.n_dofs, free, [ke]).assemble(density)
-    return A, rigid_body_modes(grid.node_coords)[free]
+    return A, rigid_body_modes(grid.node_coords)[free], GridDofs(grid.shape, 3, free)
 
 
-def poisson() -> sp.csr_matrix:
+def poisson() -> tuple[sp.csr_matrix, GridDofs]:
     """The Darcy conductance of a 10 x 8 quad grid (unit conductivity), pressure fixed at x = 0."""
     grid = Grid((10, 8), (1.0, 1.0))
     ke = ElementMatrices(grid.h, 0.3, "plane_stress").conductance
-    return PatternAssembler(grid.element_nodes, grid.n_nodes, _clamped(grid, 1), [ke]).assemble(
-        np.ones(grid.n_elements))
+    free = _clamped(grid, 1)
+    A = PatternAssembler(grid.element_nodes, grid.n_nodes, free, [ke]).assemble(np.ones(grid.n_elements))
+    return A, GridDofs(grid.shape, 1, free)
 
 
 @pytest.fixture(scope="module", params=["elasticity", "poisson"])
 def system(request) -> System:
     if request.param == "elasticity":
-        A, B = elasticity()
-        return System("elasticity", A, B)
-    return System("poisson", poisson(), None)
+        return System("elasticity", *elasticity())
+    A, dofs = poisson()
+    return System("poisson", A, None, dofs)
 
 
 @pytest.fixture(params=BACKENDS, ids=[b[2] for b in BACKENDS])
 def make(request):
-    """``make(near_nullspace)``: a fresh backend of this parametrisation."""
+    """``make(near_nullspace, grid_dofs)``: a fresh backend of this parametrisation (for the system on ``grid_dofs``:
+    the multigrid coarsens that grid)."""
     name, kwargs, label = request.param
     if "pardiso" in label:
         _needs_pardiso()
     option = (name, dict(kwargs)) if kwargs else name
-    return lambda near_nullspace=None: make_solver(option, near_nullspace)
+    return lambda near_nullspace=None, grid_dofs=None: make_solver(option, near_nullspace, grid_dofs=grid_dofs)
 
 
 def _rhs(n: int, k: int | None = None, seed: int = 1) -> np.ndarray:
@@ -166,7 +180,7 @@ def _rhs(n: int, k: int | None = None, seed: int = 1) -> np.ndarray:
 # --- the contract -------------------------------------------------------------------------------------------
 class TestSolverContract:
     def test_solves_an_spd_system_to_its_stated_tolerance(self, make, system):
-        solver = make(system.B)
+        solver = make(system.B, system.dofs)
         solver.prepare(system.A)
         b = _rhs(system.n)
         x, info = solver.solve(b)
@@ -178,7 +192,7 @@ class TestSolverContract:
         assert error <= 10 * system.cond * solver.tol, (error, system.cond, solver.tol)
 
     def test_reports_its_diagnostics(self, make, system):
-        solver = make(system.B)
+        solver = make(system.B, system.dofs)
         solver.prepare(system.A)
         b = _rhs(system.n)
         x, info = solver.solve(b)
@@ -193,7 +207,7 @@ class TestSolverContract:
         assert json.loads(json.dumps(record)) == record
 
     def test_a_second_right_hand_side_reuses_the_setup(self, make, system, monkeypatch):
-        solver = make(system.B)
+        solver = make(system.B, system.dofs)
         setups = []
         real = solver._setup
         monkeypatch.setattr(solver, "_setup", lambda A: (setups.append(A), real(A)))
@@ -212,7 +226,7 @@ class TestSolverContract:
         np.testing.assert_allclose(x3, x2 / 2.0, rtol=0, atol=20 * system.cond * solver.tol * np.abs(x2).max())
 
     def test_several_right_hand_sides_at_once(self, make, system):
-        solver = make(system.B)
+        solver = make(system.B, system.dofs)
         solver.prepare(system.A)
         B = _rhs(system.n, 3)
         X, info = solver.solve(B)
@@ -225,7 +239,7 @@ class TestSolverContract:
             np.testing.assert_allclose(X[:, j], xj, rtol=0, atol=10 * system.cond * solver.tol * np.abs(xj).max())
 
     def test_a_warm_start_at_the_solution_stays_there(self, make, system):
-        solver = make(system.B)
+        solver = make(system.B, system.dofs)
         solver.prepare(system.A)
         b = _rhs(system.n)
         x, _ = solver.solve(b)
@@ -234,7 +248,7 @@ class TestSolverContract:
         np.testing.assert_allclose(again, x, rtol=0, atol=10 * system.cond * solver.tol * np.abs(x).max())
 
     def test_a_non_finite_right_hand_side_is_reported_not_solved(self, make, system):
-        solver = make(system.B)
+        solver = make(system.B, system.dofs)
         solver.prepare(system.A)
         b = _rhs(system.n)
         b[3] = np.nan
@@ -244,25 +258,25 @@ class TestSolverContract:
 
     def test_solve_before_prepare_is_an_error(self, make):
         with pytest.raises(RuntimeError, match=r"prepare\(A\)"):
-            make().solve(np.ones(4))
+            make(None, poisson()[1]).solve(np.ones(4))
 
 
 # --- singular and indefinite matrices ---------------------------------------------------------------------
-def _bad_systems() -> dict[str, tuple[sp.csr_matrix, np.ndarray, np.ndarray | None]]:
-    """Matrices outside the SPD promise, with a right-hand side and the near-nullspace AMG would get."""
+def _bad_systems() -> dict[str, tuple[sp.csr_matrix, np.ndarray, np.ndarray | None, GridDofs]]:
+    """Matrices outside the SPD promise, with a right-hand side, the near-nullspace AMG would get and the grid."""
     rng = np.random.default_rng(3)
-    floating, modes = elasticity(floating=True)
+    floating, modes, floating_dofs = elasticity(floating=True)
     net = rng.standard_normal(floating.shape[0])  # a net force and moment: no solution exists
     balanced = net - modes @ np.linalg.lstsq(modes, net, rcond=None)[0]  # orthogonal to the rigid modes
-    P = poisson()
+    P, dofs = poisson()
     eig = np.linalg.eigvalsh(P.toarray())
     indefinite = (P - 0.5 * (eig[3] + eig[4]) * sp.identity(P.shape[0])).tocsr()  # nonsingular, 4 negative
     b = rng.standard_normal(P.shape[0])
     return {
-        "singular-inconsistent": (floating, net, modes),
-        "singular-consistent": (floating, balanced, modes),
-        "indefinite": (indefinite, b, None),
-        "negative-definite": ((-P).tocsr(), b, None),
+        "singular-inconsistent": (floating, net, modes, floating_dofs),
+        "singular-consistent": (floating, balanced, modes, floating_dofs),
+        "indefinite": (indefinite, b, None, dofs),
+        "negative-definite": ((-P).tocsr(), b, None, dofs),
     }
 
 
@@ -276,6 +290,9 @@ EXPECTED = {
                 "negative-definite": "solved"},  # an LU factorisation: exact for nonsingular indefinite A
     "amg": {"singular-inconsistent": "reported", "singular-consistent": "solved", "indefinite": None,
             "negative-definite": "reported"},  # CG: an indefinite system may converge or not (None: either)
+    # the coarsest level's Cholesky factor (PARDISO) meets the zero or negative pivot, or the smoother a
+    # non-positive diagonal; without MKL the coarse LU factor decides, as for 'superlu' (not run here)
+    "mg": dict.fromkeys(BAD, "refused" if pardiso.available() else None),
 }
 
 
@@ -305,8 +322,8 @@ SINGULAR_ACCEPTED = pytest.mark.xfail(
 @pytest.mark.parametrize("case", list(BAD))
 def test_a_singular_or_indefinite_matrix_is_refused_reported_or_truly_solved(make, case, request, recwarn):
     # recwarn: pyamg's CG warns "Indefinite matrix detected" (with a filter of its own that 'ignore' cannot beat)
-    A, b, modes = BAD[case]
-    solver = make(modes)
+    A, b, modes, dofs = BAD[case]
+    solver = make(modes, dofs)
     if case == "singular-inconsistent" and _kind(solver) == "superlu":
         request.applymarker(SINGULAR_ACCEPTED)
     outcome, detail = _outcome(solver, A, b)
@@ -322,10 +339,10 @@ def test_every_backend_class_is_built_by_a_registered_name():
     for name, kwargs, label in BACKENDS:
         if "pardiso" in label and not pardiso.available():
             continue
-        built.add(type(make_solver((name, kwargs) if kwargs else name)))
+        built.add(type(make_solver((name, kwargs) if kwargs else name, grid_dofs=poisson()[1])))
     classes = {c for c in _subclasses(LinearSolver) if c.__module__.startswith("fem.solve")}
     assert classes and classes <= built, f"backend classes no registered name builds: {classes - built}"
-    assert {"direct", "amg"} <= set(registered_names())
+    assert {"direct", "amg", "mg"} <= set(registered_names())
 
 
 @pytest.mark.parametrize("name", registered_names())
@@ -343,7 +360,7 @@ def test_the_direct_solver_factorises_once_for_every_right_hand_side(monkeypatch
     if pardiso.available():
         real_factor = pardiso.Pardiso.factor
         monkeypatch.setattr(pardiso.Pardiso, "factor", lambda self, A: (calls.append("pardiso"), real_factor(self, A)))
-    A, _ = elasticity()
+    A, _, _ = elasticity()
     backends = ["superlu"] + (["pardiso"] if pardiso.available() else [])
     for backend in backends:
         calls.clear()
@@ -357,7 +374,7 @@ def test_the_direct_solver_factorises_once_for_every_right_hand_side(monkeypatch
 
 @pytest.mark.parametrize("reuse, rebuilds", [("never", 3), ("always", 1), ("auto", 1)])
 def test_amg_keeps_or_rebuilds_its_hierarchy_as_its_reuse_option_says(reuse, rebuilds):
-    A, B = elasticity()
+    A, B, _ = elasticity()
     solver = make_solver(("amg", {"reuse": reuse, "max_coarse": 30}), B)
     b = _rhs(A.shape[0])
     hierarchies = []
@@ -376,7 +393,7 @@ def test_amg_builds_its_whole_preconditioner_in_prepare(monkeypatch):
     real = pyamg.multilevel.pinv
     monkeypatch.setattr(pyamg.multilevel, "pinv", lambda *a, **k: (phase["pinv"].append(phase["now"]),
                                                                     real(*a, **k))[1])
-    A, B = elasticity()
+    A, B, _ = elasticity()
     solver = make_solver("amg", B)
     solver.prepare(A)
     phase["now"] = "solve"
@@ -387,7 +404,7 @@ def test_amg_builds_its_whole_preconditioner_in_prepare(monkeypatch):
 
 # --- the float32 refinement (fem.solve.refine) -----------------------------------------------------------
 def test_block_pcg_converges_on_the_true_residual_and_says_when_it_does_not():
-    A = poisson()
+    A, _ = poisson()
     inverse_diagonal = 1.0 / A.diagonal()
 
     def jacobi(r: np.ndarray) -> np.ndarray:

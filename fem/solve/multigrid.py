@@ -1,0 +1,305 @@
+r"""Geometric multigrid-preconditioned conjugate gradients on structured grids.
+
+The hierarchy
+-------------
+Level 0 is the system on the free dofs. Level :math:`l+1` lives on the grid
+with half the elements per axis (:mod:`fem.solve.transfer`, any counts) and
+its operator is the Galerkin product
+
+.. math::  A_{l+1} = P_l^T A_l P_l ,
+
+so every coarse operator carries the design's stiffness (solid and void
+alike) exactly as seen through linear interpolation; no coarse rediscretisation
+of the design is made. Coarsening stops at the first level with at most
+``coarse_max`` dofs, which is factorised (PARDISO, float32 where it holds;
+SuperLU without MKL): the factor is of a grid :math:`8^{L-1}` times smaller
+than the fine one, so memory grows linearly with the fine grid.
+
+The preconditioner is one V-cycle: ``degree`` Chebyshev-Jacobi steps
+(:mod:`fem.solve.smoothers`) before and after each coarse correction; it is
+a fixed SPD operator, so plain CG applies. Several right-hand sides (the
+forward solve and an adjoint) run as independent CG iterations that share
+each preconditioner call and stop one by one.
+
+Why a large coarse level: on crisp 0/1 designs the solid walls are one to
+three fine cells thin, and the eight-times coarser level of each coarsening
+sees them only as a smeared stiffness. Measured on the paper mesh (101,634
+free dofs, a thresholded CPPN design, relative residual 1e-8): 26 CG
+iterations with two levels (a 15,288-dof coarse factor), 73 with three, 155
+with four; 20-25 on the uniform start whatever the depth. The coarse factor
+of two levels costs 0.15-0.3 s, a fifth of the fine factor's time and 1 %
+of its memory; see ``docs/method.md`` (linear solvers) for the measured
+trade.
+
+Recycling
+---------
+``reuse`` decides what a new matrix (the next design) rebuilds:
+
+* ``'never'``: every level (Galerkin products, smoother intervals, the coarse
+  factor);
+* ``'always'``: only the finest level's smoother; the coarse levels stay those
+  of the last rebuild (a stale but SPD preconditioner: CG stays exact, only its
+  iteration count can grow);
+* ``'auto'``: as ``'always'``, and everything is rebuilt when a solve needs more
+  than ``rebuild_factor`` times the iterations of the first solve after the last
+  rebuild, or misses its tolerance.
+
+Solves start from ``x0`` when given (the previous design's displacement).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from fem.errors import FemError
+from fem.solve import pardiso
+from fem.solve.base import LinearSolver
+from fem.solve.refine import block_pcg
+from fem.solve.smoothers import ChebyshevSmoother
+from fem.solve.transfer import GridDofs, grid_prolongation
+
+#: Levels at most, whatever ``coarse_max`` (a 2**9 coarsening of any grid this project meshes is one cell).
+MAX_LEVELS = 10
+
+
+class CoarseFactor:
+    """The direct solve of the coarsest level: PARDISO (float32, else float64) or SuperLU.
+
+    The factor keeps its symbolic analysis while the coarse matrix keeps its sparsity pattern.
+    """
+
+    def __init__(self) -> None:
+        self._pardiso: pardiso.Pardiso | None = None
+        self._single = True
+        self._lu = None
+        self.method = ""
+
+    def factor(self, A: sp.csr_matrix) -> None:
+        if not pardiso.available():
+            self._lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+            self.method = "superlu"
+            return
+        if self._pardiso is None:
+            self._pardiso = pardiso.Pardiso(single=self._single)
+        try:
+            self._pardiso.factor(A)
+        except FemError:
+            if not self._single:
+                raise
+            self._pardiso.release()  # a float32 factor broke down on a badly conditioned coarse matrix
+            self._single = False
+            self._pardiso = pardiso.Pardiso(single=False)
+            self._pardiso.factor(A)
+        self.method = "pardiso:single" if self._single else "pardiso"
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        return self._lu.solve(b) if self._pardiso is None else self._pardiso.solve(b)
+
+
+class _Level:
+    """One level: its operator, smoother, and the transfer to the next coarser level."""
+
+    def __init__(self, A: sp.csr_matrix, dofs: GridDofs, smoother: ChebyshevSmoother) -> None:
+        self.A = A
+        self.dofs = dofs
+        self.smoother = smoother
+        self.P: sp.csr_matrix | None = None
+        self.R: sp.csr_matrix | None = None
+
+
+class Hierarchy:
+    """The multigrid levels of one system and its V-cycle.
+
+    Parameters
+    ----------
+    dofs : GridDofs
+        The finest grid and its free dofs.
+    coarse_max : int
+        Coarsen until a level has at most this many dofs (then factorise it).
+    levels : int
+        Number of levels; 0 chooses it by ``coarse_max``.
+    degree, smoothing_ratio : int, float
+        Chebyshev smoother settings (:class:`fem.solve.smoothers.ChebyshevSmoother`).
+    """
+
+    def __init__(self, dofs: GridDofs, coarse_max: int = 20_000, levels: int = 0, degree: int = 2,
+                 smoothing_ratio: float = 10.0) -> None:
+        self.fine = dofs
+        self.coarse_max = coarse_max
+        self.n_levels = levels
+        self.degree = degree
+        self.smoothing_ratio = smoothing_ratio
+        self.levels: list[_Level] = []
+        self.coarse = CoarseFactor()
+        self._transfers: list[tuple[sp.csr_matrix, sp.csr_matrix, GridDofs]] = []
+        self._smoothers = [self._smoother()]
+
+    def _smoother(self) -> ChebyshevSmoother:
+        return ChebyshevSmoother(self.degree, self.smoothing_ratio)
+
+    def _coarser(self, level: _Level) -> bool:
+        """Whether ``level`` gets a coarser level below it."""
+        depth = len(self.levels)
+        if self.n_levels:
+            return depth < self.n_levels
+        return (level.A.shape[0] > self.coarse_max and depth < MAX_LEVELS
+                and any(n > 1 for n in level.dofs.shape))
+
+    def _transfer(self, depth: int, dofs: GridDofs) -> tuple[sp.csr_matrix, sp.csr_matrix, GridDofs]:
+        """Prolongation, restriction and coarse dofs below level ``depth`` (built once: they depend on the grid)."""
+        if depth == len(self._transfers):
+            P, coarse = grid_prolongation(dofs)
+            self._transfers.append((P, P.T.tocsr(), coarse))
+        return self._transfers[depth]
+
+    def build(self, A: sp.csr_matrix) -> None:
+        """Every level for the matrix ``A`` (on the free dofs of the finest grid)."""
+        if A.shape[0] != int(np.count_nonzero(self.fine.free)):
+            raise FemError(f"multigrid: the matrix has {A.shape[0]} rows, the grid has "
+                           f"{int(np.count_nonzero(self.fine.free))} free dofs")
+        old = self.levels
+        self.levels = []
+        level = _Level(A, self.fine, self._smoothers[0])
+        while True:
+            self.levels.append(level)
+            if not self._coarser(level):
+                break
+            depth = len(self.levels)
+            level.P, level.R, dofs = self._transfer(depth - 1, level.dofs)
+            coarse_A = _same_pattern(level.R @ (level.A @ level.P), old[depth].A if depth < len(old) else None)
+            if depth == len(self._smoothers):
+                self._smoothers.append(self._smoother())
+            level = _Level(coarse_A, dofs, self._smoothers[depth])
+        for lv in self.levels[:-1]:
+            lv.smoother.prepare(lv.A)
+        self.coarse.factor(self.levels[-1].A)
+
+    def replace_finest(self, A: sp.csr_matrix) -> None:
+        """Swap in a new finest matrix, keeping the coarse levels (and re-fitting the finest smoother)."""
+        self.levels[0].A = A
+        if len(self.levels) > 1:
+            self.levels[0].smoother.prepare(A)
+        else:
+            self.coarse.factor(A)
+
+    def vcycle(self, b: np.ndarray, depth: int = 0) -> np.ndarray:
+        """One V-cycle on ``A_depth x = b`` from ``x = 0`` (a single right-hand side)."""
+        level = self.levels[depth]
+        if depth == len(self.levels) - 1:
+            return self.coarse.solve(b)
+        x = level.smoother.apply(b)
+        r = b - level.A @ x
+        x += level.P @ self.vcycle(level.R @ r, depth + 1)
+        return level.smoother.apply(b, x)
+
+    def apply(self, R: np.ndarray) -> np.ndarray:
+        """The preconditioner on each column of ``R`` (shape ``(n, k)``)."""
+        return np.stack([self.vcycle(R[:, j]) for j in range(R.shape[1])], axis=1)
+
+    def describe(self) -> list[int]:
+        """Dofs per level, finest first."""
+        return [lv.A.shape[0] for lv in self.levels]
+
+
+def _same_pattern(C: sp.csr_matrix, old: sp.csr_matrix | None) -> sp.csr_matrix:
+    """``C`` (sorted), written into ``old``'s arrays when the sparsity patterns agree, so that a factor of the
+    coarsest level keeps its symbolic analysis (PARDISO identifies a pattern by its index arrays)."""
+    C = C.tocsr()
+    C.sort_indices()
+    if (old is not None and old.shape == C.shape and old.nnz == C.nnz and np.array_equal(old.indptr, C.indptr)
+            and np.array_equal(old.indices, C.indices)):
+        return sp.csr_matrix((C.data, old.indices, old.indptr), shape=C.shape)
+    return C
+
+
+class _Columns:
+    """``A @ X`` one column at a time (SciPy's sparse product with a block is several times slower)."""
+
+    def __init__(self, A: sp.csr_matrix) -> None:
+        self.A = A
+
+    def __matmul__(self, X: np.ndarray) -> np.ndarray:
+        if X.ndim == 1:
+            return self.A @ X
+        return np.stack([self.A @ X[:, j] for j in range(X.shape[1])], axis=1)
+
+
+class MultigridSolver(LinearSolver):
+    """Conjugate gradients preconditioned by a geometric multigrid V-cycle.
+
+    Parameters
+    ----------
+    dofs : GridDofs
+        The structured grid and free dofs the matrices live on.
+    tol : float
+        Relative residual ``||b - A x|| / ||b||`` every column must reach.
+    maxiter : int
+        CG iterations at most; a solve that needs more is reported as not converged.
+    coarse_max : int
+        Dofs of the coarsest level at most (it is factorised).
+    levels : int
+        Number of levels (0: as many as ``coarse_max`` asks for).
+    degree : int
+        Chebyshev smoothing steps before and after each coarse correction.
+    smoothing_ratio : float
+        ``lambda_hi / lambda_lo`` of the interval the smoother damps.
+    reuse : {'never', 'always', 'auto'}
+        What a new matrix rebuilds (see the module docstring).
+    rebuild_factor : float
+        ``'auto'``: rebuild when a solve needs more than this times the iterations after the last rebuild.
+    """
+
+    name = "mg"
+
+    def __init__(self, dofs: GridDofs, tol: float = 1e-8, maxiter: int = 300, coarse_max: int = 20_000,
+                 levels: int = 0, degree: int = 2, smoothing_ratio: float = 10.0, reuse: str = "never",
+                 rebuild_factor: float = 1.5) -> None:
+        super().__init__(tol)
+        if not 0 < tol < 1:
+            raise FemError(f"mg option tol must be in (0, 1), got {tol!r}")
+        for key, value, low in (("maxiter", maxiter, 1), ("coarse_max", coarse_max, 1), ("levels", levels, 0)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise FemError(f"mg option {key} must be an integer >= {low}, got {value!r}")
+        if reuse not in ("never", "always", "auto"):
+            raise FemError(f"mg option reuse must be 'never', 'always' or 'auto', got {reuse!r}")
+        if not rebuild_factor >= 1:
+            raise FemError(f"mg option rebuild_factor must be at least 1, got {rebuild_factor!r}")
+        self.maxiter = maxiter
+        self.reuse = reuse
+        self.rebuild_factor = float(rebuild_factor)
+        self.hierarchy = Hierarchy(dofs, coarse_max, levels, degree, smoothing_ratio)
+        self._baseline: int | None = None
+        self._stale = True
+        self.rebuilds = 0
+        self._failure = ""
+
+    def _setup(self, A: sp.csr_matrix) -> None:
+        if self._stale or self.reuse == "never" or not self.hierarchy.levels:
+            self.hierarchy.build(A)
+            self.rebuilds += 1
+            self._stale = False
+            self._baseline = None
+        else:
+            self.hierarchy.replace_finest(A)
+
+    def _solve(self, b: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, int]:
+        cols = b[:, None] if b.ndim == 1 else b
+        start = None if x0 is None else (x0[:, None] if x0.ndim == 1 else x0)
+        x, iterations, ok = block_pcg(_Columns(self.A), cols, self.hierarchy.apply, self.tol, self.maxiter, start)
+        self._failure = "" if ok else f"CG reached maxiter = {self.maxiter}"
+        if self.reuse == "auto":
+            if self._baseline is None:
+                self._baseline = max(iterations, 1)
+            elif not ok or iterations > self.rebuild_factor * self._baseline:
+                self._stale = True
+        return (x[:, 0] if b.ndim == 1 else x), iterations
+
+    def solve(self, b: np.ndarray, x0: np.ndarray | None = None):
+        """:meth:`LinearSolver.solve`, naming the levels in the method and the iteration cap in a failure."""
+        self.name = "mg:" + "/".join(str(n) for n in self.hierarchy.describe()) + f":{self.hierarchy.coarse.method}"
+        x, info = super().solve(b, x0)
+        if not info.converged and self._failure:
+            info.reason = f"{info.reason} ({self._failure})"
+        return x, info

@@ -1,0 +1,115 @@
+r"""Chebyshev smoothing with a diagonal (Jacobi) preconditioner, for multigrid.
+
+For an SPD matrix :math:`A` with diagonal :math:`D`, the smoother of degree
+:math:`k` applies the Chebyshev polynomial that is smallest on the interval
+:math:`[\lambda_{lo}, \lambda_{hi}]` of the spectrum of :math:`D^{-1}A`: with
+:math:`\theta = (\lambda_{hi} + \lambda_{lo})/2`,
+:math:`\delta = (\lambda_{hi} - \lambda_{lo})/2`, :math:`\sigma = \theta/\delta`
+and :math:`\rho_0 = 1/\sigma`,
+
+.. math::
+
+    d_0 = \frac{1}{\theta} D^{-1} r_0, \qquad
+    x_{j+1} = x_j + d_j, \qquad r_{j+1} = r_j - A d_j, \\
+    \rho_{j+1} = \frac{1}{2\sigma - \rho_j}, \qquad
+    d_{j+1} = \rho_{j+1}\rho_j\, d_j + \frac{2\rho_{j+1}}{\delta} D^{-1} r_{j+1}
+
+(Saad, *Iterative Methods for Sparse Linear Systems*, algorithm 12.1). The
+error is multiplied by a fixed polynomial in :math:`D^{-1}A`, the same before
+and after the coarse correction, so a V-cycle built on it is a symmetric
+positive definite preconditioner. The interval is
+:math:`[\lambda_{hi}/\text{ratio}, \lambda_{hi}]`: the smoother damps the upper
+part of the spectrum and leaves the lower part to the coarse grid. Because
+:math:`D^{-1}A` is invariant to a scaling of the coefficients, a contrast of
+1e9 between solid and void leaves the smoother's interval where it is.
+
+:math:`\lambda_{hi}` is a power-iteration estimate of the largest eigenvalue of
+:math:`D^{-1}A` times a safety factor, never above the Gershgorin bound
+:math:`\max_i \sum_j |a_{ij}|/a_{ii}`; the iteration starts from the last
+estimate's vector, so a slowly changing matrix needs few steps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from fem.errors import FemError
+
+
+class ChebyshevSmoother:
+    """Jacobi-preconditioned Chebyshev smoothing of one level.
+
+    Parameters
+    ----------
+    degree : int
+        Matrix products per application (1 is damped Jacobi with weight ``1/theta``).
+    ratio : float
+        ``lambda_hi / lambda_lo`` of the smoothed interval.
+    safety : float
+        Factor on the power-iteration estimate of ``lambda_max(D^-1 A)``.
+    power_steps : int
+        Power iterations per new matrix.
+    """
+
+    def __init__(self, degree: int = 2, ratio: float = 10.0, safety: float = 1.1, power_steps: int = 10) -> None:
+        if not isinstance(degree, int) or degree < 1:
+            raise FemError(f"multigrid option degree must be a positive integer, got {degree!r}")
+        if not ratio > 1:
+            raise FemError(f"multigrid option smoothing_ratio must be above 1, got {ratio!r}")
+        self.degree = degree
+        self.ratio = float(ratio)
+        self.safety = float(safety)
+        self.power_steps = int(power_steps)
+        self.A: sp.csr_matrix | None = None
+        self.dinv: np.ndarray | None = None
+        self.hi = self.lo = 0.0
+        self._vector: np.ndarray | None = None
+
+    def prepare(self, A: sp.csr_matrix) -> None:
+        """Take a new matrix: its inverse diagonal and spectral interval."""
+        diag = A.diagonal()
+        if not np.all(diag > 0):
+            raise FemError("multigrid: a level's matrix has a diagonal entry that is not positive (the matrix is not "
+                           "positive definite, or a dof has no stiffness at all)")
+        self.A = A
+        self.dinv = 1.0 / diag
+        self.hi = self.safety * self._largest_eigenvalue(A)
+        self.lo = self.hi / self.ratio
+
+    def _largest_eigenvalue(self, A: sp.csr_matrix) -> float:
+        """Power-iteration estimate of ``lambda_max(D^-1 A)``, capped by its Gershgorin bound."""
+        n = A.shape[0]
+        abs_sums = np.asarray(abs(A).sum(axis=1)).ravel()
+        gershgorin = float(np.max(abs_sums * self.dinv))
+        x = self._vector if self._vector is not None and self._vector.size == n else \
+            np.random.default_rng(0).standard_normal(n)
+        lam = 0.0
+        for _ in range(self.power_steps):
+            y = self.dinv * (A @ x)
+            norm = np.linalg.norm(y)
+            if norm == 0:
+                break
+            lam = norm / np.linalg.norm(x)
+            x = y / norm
+        self._vector = x
+        return min(lam, gershgorin / self.safety) if lam > 0 else gershgorin / self.safety
+
+    def apply(self, b: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
+        """Smooth ``A x = b`` from ``x`` (zero when None) with ``degree`` Chebyshev steps."""
+        A, dinv = self.A, self.dinv
+        theta, delta = 0.5 * (self.hi + self.lo), 0.5 * (self.hi - self.lo)
+        sigma = theta / delta
+        rho = 1.0 / sigma
+        r = b.copy() if x is None else b - A @ x
+        x = np.zeros_like(b) if x is None else x.copy()
+        d = dinv * r / theta
+        for step in range(self.degree):
+            x += d
+            if step == self.degree - 1:
+                break
+            r -= A @ d
+            rho_next = 1.0 / (2.0 * sigma - rho)
+            d = rho_next * rho * d + (2.0 * rho_next / delta) * (dinv * r)
+            rho = rho_next
+        return x
