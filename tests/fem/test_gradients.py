@@ -17,11 +17,20 @@ FUNCS = {
 }
 
 
-def _check(model: Model, x: np.ndarray, rng: np.random.Generator, n_probe: int = 6, h: float = 1e-5) -> None:
+def _check(model: Model, x: np.ndarray, rng: np.random.Generator, n_probe: int = 6, h: float = 1e-5,
+           solve_tol: float = 0.0) -> None:
+    """Adjoint against central differences, relative to the largest gradient entry of each material.
+
+    A difference quotient carries ``noise = max(solve_tol, eps) * |f| / h`` of its own: rounding, and for an
+    iterative solver of relative tolerance ``solve_tol`` the two perturbed solutions' differing errors. The
+    check is ``|FD - adjoint| <= 1e-5 * max|grad| + 10 * noise``, so a gradient that is exactly zero (EL's with
+    respect to a selector variable) is compared with that noise and not with 0.
+    """
     ev = model.evaluate(x)
     assert ev.converged, ev.reason
     for name, value in FUNCS.items():
         grad = ev.gradients[name]
+        noise = max(solve_tol, np.finfo(float).eps) * abs(value(ev)) / h
         # probe the largest-magnitude entries and a few random ones, per material
         for k in range(model.m):
             idx = np.concatenate([np.argsort(-np.abs(grad[k]))[:n_probe // 2],
@@ -31,9 +40,10 @@ def _check(model: Model, x: np.ndarray, rng: np.random.Generator, n_probe: int =
                 xp[k, e] += h
                 xm[k, e] -= h
                 fd = (value(model.evaluate(xp, gradients=())) - value(model.evaluate(xm, gradients=()))) / (2 * h)
-                scale = max(np.abs(grad[k]).max(), 1e-300)
-                err = abs(fd - grad[k, e]) / scale
-                assert err < 1e-5, f"{name} d/dx[{k},{e}]: adjoint {grad[k, e]:.6e} vs FD {fd:.6e} (rel {err:.1e})"
+                scale = np.abs(grad[k]).max()
+                err = abs(fd - grad[k, e])
+                assert err <= 1e-5 * scale + 10 * noise, \
+                    f"{name} d/dx[{k},{e}]: adjoint {grad[k, e]:.6e} vs FD {fd:.6e} (abs {err:.1e}, scale {scale:.1e})"
 
 
 @pytest.mark.parametrize("dim", [2, 3])

@@ -1,0 +1,194 @@
+"""Geometric multigrid (fem.solve.multigrid): transfer, V-cycle convergence, contrast, analysis, gradients."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from fem.analysis import Model
+from fem.errors import FemError
+from fem.mesh.grid import Grid
+from fem.physics.assembly import PatternAssembler
+from fem.physics.elements import ElementMatrices
+from fem.scene import scene_from_dict
+from fem.solve import GridDofs, make_solver
+from fem.solve.multigrid import Hierarchy
+from fem.solve.transfer import axis_prolongation, coarse_positions, grid_prolongation
+from tests.fem.scenes import small_gripper
+from tests.fem.test_gradients import _check
+
+
+# --- transfer -----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 6, 7, 25])
+def test_axis_prolongation_interpolates_linear_functions_exactly(n: int) -> None:
+    P = axis_prolongation(n)
+    pos = coarse_positions(n)
+    assert P.shape == (n + 1, pos.size) and pos[0] == 0 and pos[-1] == n
+    assert np.all(np.diff(pos) >= 1) and np.all(np.diff(pos) <= 2)
+    fine = np.arange(n + 1, dtype=float)
+    np.testing.assert_allclose(P @ pos.astype(float), fine, atol=1e-14)  # the coordinate
+    np.testing.assert_allclose(P @ np.ones(pos.size), np.ones(n + 1), atol=1e-14)  # a constant
+    assert np.all(P.toarray() >= 0)
+
+
+def test_grid_prolongation_reproduces_trilinear_fields_on_the_free_dofs() -> None:
+    grid = Grid((5, 4, 3), (1.0, 2.0, 0.5))
+    free = np.ones(grid.n_dofs, dtype=bool)
+    free[: 3 * (grid.shape[0] + 1)] = False  # a row of nodes prescribed
+    P, coarse = grid_prolongation(GridDofs(grid.shape, 3, free))
+    assert coarse.shape == (3, 2, 2)
+    # u = (x y, z, 1 + x) is linear in each coordinate, so interpolated exactly; the coarse nodes sit on fine
+    # nodes 0, 2, 4, 5 along x (5 elements): their coordinates come through the positions
+    fine_nodes = np.array(np.unravel_index(np.arange(grid.n_nodes), grid.node_shape, order="F")).T
+    coarse_nodes = np.array(np.unravel_index(np.arange(int(np.prod([n + 1 for n in coarse.shape]))),
+                                             [n + 1 for n in coarse.shape], order="F")).T
+    positions = [coarse_positions(n) for n in grid.shape]
+    coarse_xyz = np.stack([positions[a][coarse_nodes[:, a]] * grid.h[a] for a in range(3)], axis=1)
+    fine_xyz = fine_nodes * np.array(grid.h)
+
+    def values(xyz: np.ndarray) -> np.ndarray:
+        x, y, z = xyz.T
+        return np.stack([x * y, z, 1 + x], axis=1).ravel()
+    np.testing.assert_allclose(P @ values(coarse_xyz)[coarse.free], values(fine_xyz)[free], atol=1e-12)
+
+
+# --- the V-cycle -------------------------------------------------------------------------------------------
+def _poisson(n: int) -> tuple[sp.csr_matrix, GridDofs]:
+    grid = Grid((n, n, n), (1.0 / n,) * 3)
+    ke = ElementMatrices(grid.h, 0.3, "solid").conductance
+    free = grid.node_coords[:, 2] > 0  # pressure fixed on the face z = 0
+    return PatternAssembler(grid.element_nodes, grid.n_nodes, free, [ke]).assemble(np.ones(grid.n_elements)), \
+        GridDofs(grid.shape, 1, free)
+
+
+def _elastic(n: int, modulus: np.ndarray | None = None) -> tuple[sp.csr_matrix, GridDofs]:
+    grid = Grid((n, n, 2 * n), (1.0 / n,) * 3)
+    ke = ElementMatrices(grid.h, 0.3, "solid").stiffness
+    fixed = np.repeat(grid.node_coords[:, 2] == 0, 3)  # clamped at z = 0
+    E = np.ones(grid.n_elements) if modulus is None else modulus(grid)
+    return PatternAssembler(grid.element_dofs, grid.n_dofs, ~fixed, [ke]).assemble(E), GridDofs(grid.shape, 3, ~fixed)
+
+
+def _vcycle_factor(A: sp.csr_matrix, dofs: GridDofs, coarse_max: int, steps: int = 12) -> float:
+    """The asymptotic convergence factor of the stationary iteration x <- x + V(b - A x) on A x = 0."""
+    h = Hierarchy(dofs, coarse_max=coarse_max)
+    h.build(A)
+    e = np.random.default_rng(0).standard_normal(A.shape[0])
+    norms = []
+    for _ in range(steps):
+        e = e - h.vcycle(A @ e)
+        norms.append(np.sqrt(e @ (A @ e)))
+    return float((norms[-1] / norms[-5]) ** 0.25)  # the mean factor of the last four steps, in the energy norm
+
+
+@pytest.mark.parametrize("problem", ["poisson", "elasticity"])
+def test_the_vcycle_converges_at_a_mesh_independent_rate(problem: str) -> None:
+    build = _poisson if problem == "poisson" else _elastic
+    factors, depths = [], []
+    for n in (4, 8):
+        A, dofs = build(n)
+        coarse_max = 30 if problem == "poisson" else 100
+        factors.append(_vcycle_factor(A, dofs, coarse_max))
+        h = Hierarchy(dofs, coarse_max=coarse_max)
+        h.build(A)
+        depths.append(len(h.levels))
+    assert depths[1] == depths[0] + 1  # the finer grid has one more level, same coarsest size class
+    assert max(factors) < 0.35, factors
+    assert abs(factors[1] - factors[0]) < 0.1, factors
+
+
+def _crisp(contrast: float):
+    def modulus(grid: Grid) -> np.ndarray:
+        # a solid frame (two columns and a beam, one element thin) in void of modulus 1/contrast
+        i, j, k = np.unravel_index(np.arange(grid.n_elements), grid.shape, order="F")
+        solid = (i == 0) | (i == grid.shape[0] - 1) | (k == grid.shape[2] - 1)
+        return np.where(solid, 1.0, 1.0 / contrast)
+    return modulus
+
+
+@pytest.mark.parametrize("contrast", [1e6, 1e9])
+def test_a_contrast_of_a_billion_converges_and_agrees_with_a_direct_solve(contrast: float) -> None:
+    A, dofs = _elastic(6, _crisp(contrast))
+    rng = np.random.default_rng(1)
+    b = rng.standard_normal(A.shape[0])
+    solver = make_solver(("mg", {"coarse_max": 100, "tol": 1e-10}), grid_dofs=dofs)
+    solver.prepare(A)
+    x, info = solver.solve(b)
+    assert info.converged, info
+    assert len(solver.hierarchy.levels) >= 3
+    exact = spla.spsolve(A.tocsc(), b)
+    energy = lambda v: float(v @ (A @ v))  # noqa: E731
+    assert energy(x) == pytest.approx(energy(exact), rel=1e-8)
+    assert info.iterations < 150
+
+
+def test_a_solve_that_reaches_maxiter_says_so() -> None:
+    A, dofs = _elastic(4, _crisp(1e9))
+    solver = make_solver(("mg", {"coarse_max": 50, "maxiter": 2, "tol": 1e-12}), grid_dofs=dofs)
+    solver.prepare(A)
+    _, info = solver.solve(np.ones(A.shape[0]))
+    assert not info.converged
+    assert "above tolerance" in info.reason and "maxiter = 2" in info.reason
+
+
+def test_reuse_keeps_the_coarse_levels_and_rebuilds_them_when_asked() -> None:
+    A, dofs = _elastic(4)
+    b = np.ones(A.shape[0])
+    for reuse, rebuilds in (("never", 3), ("always", 1)):
+        solver = make_solver(("mg", {"coarse_max": 50, "reuse": reuse}), grid_dofs=dofs)
+        for scale in (1.0, 1.5, 2.0):
+            solver.prepare((scale * A).tocsr())
+            x, info = solver.solve(b)
+            assert info.converged and np.linalg.norm(scale * (A @ x) - b) <= 1e-8 * np.linalg.norm(b)
+        assert solver.rebuilds == rebuilds
+
+
+def test_mg_options_are_checked_and_need_the_grid() -> None:
+    _, dofs = _poisson(2)
+    with pytest.raises(FemError, match="needs the system's structured grid"):
+        make_solver("mg")
+    for bad, field in (({"tol": 2.0}, "tol"), ({"maxiter": 0}, "maxiter"), ({"reuse": "sometimes"}, "reuse"),
+                       ({"degree": 0}, "degree"), ({"levels": -1}, "levels")):
+        with pytest.raises(FemError, match=field):
+            make_solver(("mg", bad), grid_dofs=dofs)
+
+
+# --- through the analysis ----------------------------------------------------------------------------------
+MG = ("mg", {"coarse_max": 60, "tol": 1e-10})
+DOUBLE = ("direct", {"precision": "double"})
+
+
+def _thresholded(model: Model, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return (rng.random((model.m, model.grid.n_elements)) > 0.5).astype(float)
+
+
+@pytest.mark.parametrize("which", ["uniform", "crisp"])
+def test_the_mg_analysis_agrees_with_the_direct_one(which: str) -> None:
+    data = small_gripper(3, 3, shape=[6, 4, 10])
+    direct = Model(scene_from_dict(data), elastic_solver=DOUBLE, pressure_solver=DOUBLE)
+    mg = Model(scene_from_dict(data), elastic_solver=MG, pressure_solver=MG)
+    x = direct.scene.uniform_design() if which == "uniform" else _thresholded(direct, 3)
+    a, b = direct.evaluate(x), mg.evaluate(x)
+    assert b.converged, b.reason
+    assert any(s["method"].startswith("mg:") and s["iterations"] > 0 for s in b.solves)
+    assert len(mg.elastic_solver.hierarchy.levels) >= 2
+    for name in ("strain_energy_mJ", "output_displacement_mm", "energy_loss"):
+        assert getattr(b, name) == pytest.approx(getattr(a, name), rel=1e-8), name
+    for name, g in a.gradients.items():
+        np.testing.assert_allclose(b.gradients[name], g, rtol=1e-6, atol=1e-8 * np.abs(g).max())
+
+
+def test_gradients_through_the_mg_path_match_finite_differences() -> None:
+    data = copy.deepcopy(small_gripper(3, 2, shape=[6, 4, 8]))
+    data["elasticity"]["solver"] = ["mg", {"coarse_max": 60, "tol": 1e-12}]
+    data["darcy"]["solver"] = ["mg", {"coarse_max": 60, "tol": 1e-12}]
+    model = Model(scene_from_dict(data))
+    rng = np.random.default_rng(7)
+    x = rng.uniform(0.2, 0.9, size=(2, model.grid.n_elements))
+    assert model.evaluate(x).solves[0]["method"].startswith("mg:")
+    _check(model, x, rng, solve_tol=1e-12)
