@@ -164,6 +164,7 @@ class Model:
             self.T = coupling_matrix(g.element_dofs, g.element_nodes, g.n_dofs, g.n_nodes, self.elements.coupling)
             self.T_t = self.T.T.tocsr()
         self._last_u: np.ndarray | None = None
+        self._last_w: np.ndarray | None = None  # the output adjoint, the warm start of the next one
         self._spring = self._output_spring()
         self._spring_slots: np.ndarray | None = None
 
@@ -270,20 +271,27 @@ class Model:
     # --- helpers ------------------------------------------------------------------
     def solver_state(self) -> tuple[dict, np.ndarray]:
         """What the next analysis depends on besides the design: the solvers' adaptive state (JSON-able) and the
-        last displacement, the warm start of an iterative (float32-refined) elastic solve (empty when none)."""
+        warm starts of an iterative (multigrid, float32-refined) elastic solve: the last displacement, shape
+        ``(n_free,)``, or with the last output adjoint ``(n_free, 2)`` (empty when none)."""
         state = {"elastic": self.elastic_solver.state_dict(),
                  "pressure": self.pressure_solver.state_dict() if self.darcy is not None else {}}
-        return state, (np.zeros(0) if self._last_u is None else self._last_u.copy())
+        if self._last_u is None:
+            return state, np.zeros(0)
+        starts = self._last_u if self._last_w is None else np.stack([self._last_u, self._last_w], axis=1)
+        return state, starts.copy()
 
     def load_solver_state(self, state: dict, last_u: np.ndarray) -> None:
         """Restore :meth:`solver_state`, so that a resumed run solves exactly as the uninterrupted one would."""
         self.elastic_solver.load_state_dict(state.get("elastic", {}))
         if self.darcy is not None:
             self.pressure_solver.load_state_dict(state.get("pressure", {}))
-        if last_u.size and last_u.shape != (int(self.free_u.sum()),):
-            raise FemError(f"a checkpoint's warm start has {last_u.size} values, the scene has "
-                           f"{int(self.free_u.sum())} free dofs")
-        self._last_u = last_u.copy() if last_u.size else None
+        n_free = int(self.free_u.sum())
+        if last_u.size and last_u.shape not in ((n_free,), (n_free, 2)):
+            raise FemError(f"a checkpoint's warm start has shape {last_u.shape}, the scene has {n_free} free dofs")
+        self._last_u = self._last_w = None
+        if last_u.size:
+            self._last_u = (last_u if last_u.ndim == 1 else last_u[:, 0]).copy()
+            self._last_w = None if last_u.ndim == 1 else last_u[:, 1].copy()
 
     def check_design(self, x: np.ndarray, field_name: str = "design") -> np.ndarray:
         """Validate and flatten a design to shape ``(m, nel)``."""
@@ -363,7 +371,8 @@ class Model:
         rhs = f[free] if not want_d else np.stack([f[free], self.l_out[free]], axis=1)
         x0 = None
         if self._last_u is not None:
-            x0 = self._last_u if not want_d else np.stack([self._last_u, np.zeros(free.sum())], axis=1)
+            w0 = self._last_w if self._last_w is not None else np.zeros(free.sum())
+            x0 = self._last_u if not want_d else np.stack([self._last_u, w0], axis=1)
         sol, info = self._solve("elastic", K, rhs, x0)
         infos += info
         u = np.zeros(g.n_dofs)
@@ -373,6 +382,7 @@ class Model:
         if want_d:
             w = np.zeros(g.n_dofs)
             w[free] = sol[:, 1]
+            self._last_w = sol[:, 1].copy()
 
         se = float(u[free] @ (K @ u[free]))
         disp = float(self.l_out @ u) if self.scene.output is not None else float("nan")

@@ -40,7 +40,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     from fem.output.io import json_safe
     from fem.scene import load_scene
 
-    scene = load_scene(args.scene)
+    scene = with_solver(load_scene(args.scene), args.solver)
     model = Model(scene)
     x = scene.uniform_design() if args.design is None else load_design_file(args.design, scene.n_materials)
     ev = model.evaluate(x, gradients=("strain_energy", "output_displacement") if args.gradients else ())
@@ -58,6 +58,16 @@ def cmd_analyze(args: argparse.Namespace) -> int:
                   f"setup {s['setup_seconds']:.2f} s, solve {s['seconds']:.2f} s")
         print(f"  {'converged' if ev.converged else 'NOT converged: ' + ev.reason} in {ev.seconds:.2f} s")
     return 0 if ev.converged else 1
+
+
+def with_solver(scene, solver: str | None):
+    """``scene`` with ``solver`` ('direct' or 'mg', default options) for the elastic and the Darcy system
+    (None: the scene's own)."""
+    if solver is None:
+        return scene
+    import dataclasses
+
+    return dataclasses.replace(scene, elastic_solver=solver, pressure_solver=solver)
 
 
 def load_settings(path: str | None, overrides: dict, defaults: dict | None = None, scene=None):
@@ -107,6 +117,7 @@ def cmd_optimize(args: argparse.Namespace) -> int:
 
         setup = level(args.level, scene)
         scene, defaults = setup.scene, {"max_iter": setup.level.max_iter}
+    scene = with_solver(scene, args.solver)
     settings = load_settings(args.settings, {"cost": args.cost, "n": args.n, "max_iter": args.max_iter,
                                              "move": args.move, "optimizer": args.optimizer}, defaults, scene)
     out = Path(args.out) if args.out else under_runs(scene.name)
@@ -143,6 +154,10 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     return 0 if design.status in GOOD_STATUSES else 1
 
 
+SOLVER_CHOICES = ("direct", "mg")
+SOLVER_HELP = ("linear solver of the elastic and the Darcy system with its default options, instead of the scene's: "
+               "'direct' (sparse Cholesky) or 'mg' (multigrid-preconditioned CG)")
+
 #: Modules of :mod:`loop.commands` whose ``register(subparsers)`` adds more sub-commands.
 COMMAND_MODULES: tuple[str, ...] = ("loop.commands.export", "loop.commands.baseline", "loop.commands.surrogate",
                                       "loop.commands.lab", "loop.commands.campaign")
@@ -156,6 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--design", help="design.npz with the variables 'x' (default: the scene's uniform design)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--gradients", action="store_true", help="also compute the adjoint gradients of SE and D")
+    p.add_argument("--solver", choices=SOLVER_CHOICES, help=SOLVER_HELP)
     p.set_defaults(func=cmd_analyze)
 
     p = sub.add_parser("optimize", help="topology optimisation of a scene (resumes a run folder's checkpoint)")
@@ -178,6 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--optimizer", choices=("mma", "nlopt_mma", "nlopt_ccsaq"))
     p.add_argument("--level", help="fidelity level built from the (3D) scene: 2d, 4mm, 2mm or 1mm (fem.fidelity); "
                                    "sets the grid, solver and iteration cap, and resamples --init to it")
+    p.add_argument("--solver", choices=SOLVER_CHOICES, help=SOLVER_HELP + " (after --level)")
     p.set_defaults(func=cmd_optimize)
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)

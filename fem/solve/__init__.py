@@ -21,7 +21,8 @@ Backends
     (1e-8, relative residual), ``maxiter`` (300), ``coarse_max`` (20000 dofs on the
     coarsest level), ``levels`` (0: by ``coarse_max``), ``degree`` (2 smoothing
     steps), ``smoothing_ratio`` (10), ``reuse`` ('never' | 'always' | 'auto'),
-    ``rebuild_factor`` (1.5).
+    ``rebuild_factor`` (1.5), ``threads`` (0: ``OMP_NUM_THREADS`` or the cores), ``precision``
+    ('single' | 'double': the V-cycle's arithmetic; CG is float64).
 ``'auto'``
     ``'direct'`` (the robust choice for every design the optimiser visits).
 """
@@ -45,7 +46,7 @@ _DIRECT_DEFAULTS = {"backend": "auto", "tol": 1e-10, "precision": "auto", "refin
 _AMG_DEFAULTS = {"tol": 1e-8, "maxiter": 500, "strength": ("symmetric", {"theta": 0.0}), "reuse": "auto",
                  "rebuild_factor": 1.5, "max_coarse": 1000}
 _MG_DEFAULTS = {"tol": 1e-8, "maxiter": 300, "coarse_max": 20_000, "levels": 0, "degree": 2, "smoothing_ratio": 10.0,
-                "reuse": "never", "rebuild_factor": 1.5}
+                "reuse": "never", "rebuild_factor": 1.5, "threads": 0, "precision": "single"}
 
 
 def make_solver(option: SolverOption, near_nullspace: np.ndarray | None = None,

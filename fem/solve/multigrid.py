@@ -56,6 +56,7 @@ import scipy.sparse.linalg as spla
 from fem.errors import FemError
 from fem.solve import pardiso
 from fem.solve.base import LinearSolver
+from fem.solve.parallel import RowBlocks, thread_count
 from fem.solve.refine import block_pcg
 from fem.solve.smoothers import ChebyshevSmoother
 from fem.solve.transfer import GridDofs, grid_prolongation
@@ -98,15 +99,27 @@ class CoarseFactor:
         return self._lu.solve(b) if self._pardiso is None else self._pardiso.solve(b)
 
 
-class _Level:
-    """One level: its operator, smoother, and the transfer to the next coarser level."""
+def _cast(A: sp.csr_matrix, dtype: type) -> sp.csr_matrix:
+    """``A`` with values of ``dtype``, sharing its index arrays (no copy when it has that type already)."""
+    if A.dtype == dtype:
+        return A
+    return sp.csr_matrix((A.data.astype(dtype), A.indices, A.indptr), shape=A.shape)
 
-    def __init__(self, A: sp.csr_matrix, dofs: GridDofs, smoother: ChebyshevSmoother) -> None:
+
+class _Level:
+    """One level: its operator (float64, what the next level is built from), the V-cycle's product with it (in
+    the cycle's precision), its smoother, and the transfer to the next coarser level."""
+
+    def __init__(self, A: sp.csr_matrix, dofs: GridDofs, smoother: ChebyshevSmoother, threads: int,
+                 dtype: type) -> None:
         self.A = A
+        self.product = RowBlocks(_cast(A, dtype), threads)
         self.dofs = dofs
         self.smoother = smoother
         self.P: sp.csr_matrix | None = None
         self.R: sp.csr_matrix | None = None
+        self.P_cycle: sp.csr_matrix | None = None
+        self.R_cycle: sp.csr_matrix | None = None
 
 
 class Hierarchy:
@@ -122,11 +135,19 @@ class Hierarchy:
         Number of levels; 0 chooses it by ``coarse_max``.
     degree, smoothing_ratio : int, float
         Chebyshev smoother settings (:class:`fem.solve.smoothers.ChebyshevSmoother`).
+    threads : int
+        Threads of the large matrix products (:mod:`fem.solve.parallel`; 0: automatic).
+    precision : {'single', 'double'}
+        Arithmetic of the V-cycle (the Galerkin products are always formed in float64).
     """
 
     def __init__(self, dofs: GridDofs, coarse_max: int = 20_000, levels: int = 0, degree: int = 2,
-                 smoothing_ratio: float = 10.0) -> None:
+                 smoothing_ratio: float = 10.0, threads: int = 0, precision: str = "single") -> None:
+        if precision not in ("single", "double"):
+            raise FemError(f"mg option precision must be 'single' or 'double', got {precision!r}")
         self.fine = dofs
+        self.threads = thread_count(threads)
+        self.dtype = np.float32 if precision == "single" else np.float64
         self.coarse_max = coarse_max
         self.n_levels = levels
         self.degree = degree
@@ -161,26 +182,34 @@ class Hierarchy:
                            f"{int(np.count_nonzero(self.fine.free))} free dofs")
         old = self.levels
         self.levels = []
-        level = _Level(A, self.fine, self._smoothers[0])
+        level = _Level(A, self.fine, self._smoothers[0], self.threads, self.dtype)
+        self._set_fine_product(level)
         while True:
             self.levels.append(level)
             if not self._coarser(level):
                 break
             depth = len(self.levels)
             level.P, level.R, dofs = self._transfer(depth - 1, level.dofs)
+            level.P_cycle, level.R_cycle = _cast(level.P, self.dtype), _cast(level.R, self.dtype)
             coarse_A = _same_pattern(level.R @ (level.A @ level.P), old[depth].A if depth < len(old) else None)
             if depth == len(self._smoothers):
                 self._smoothers.append(self._smoother())
-            level = _Level(coarse_A, dofs, self._smoothers[depth])
+            level = _Level(coarse_A, dofs, self._smoothers[depth], self.threads, self.dtype)
         for lv in self.levels[:-1]:
-            lv.smoother.prepare(lv.A)
+            lv.smoother.prepare(lv.A, lv.product)
         self.coarse.factor(self.levels[-1].A)
+
+    def _set_fine_product(self, level: _Level) -> None:
+        """``fine_product``: ``A @ x`` with the finest matrix in float64, for the outer CG."""
+        self.fine_product = level.product if self.dtype == np.float64 else RowBlocks(level.A, self.threads)
 
     def replace_finest(self, A: sp.csr_matrix) -> None:
         """Swap in a new finest matrix, keeping the coarse levels (and re-fitting the finest smoother)."""
         self.levels[0].A = A
+        self.levels[0].product = RowBlocks(_cast(A, self.dtype), self.threads)
+        self._set_fine_product(self.levels[0])
         if len(self.levels) > 1:
-            self.levels[0].smoother.prepare(A)
+            self.levels[0].smoother.prepare(A, self.levels[0].product)
         else:
             self.coarse.factor(A)
 
@@ -188,15 +217,18 @@ class Hierarchy:
         """One V-cycle on ``A_depth x = b`` from ``x = 0`` (a single right-hand side)."""
         level = self.levels[depth]
         if depth == len(self.levels) - 1:
-            return self.coarse.solve(b)
+            return self.coarse.solve(b).astype(self.dtype, copy=False)
         x = level.smoother.apply(b)
-        r = b - level.A @ x
-        x += level.P @ self.vcycle(level.R @ r, depth + 1)
+        r = b - level.product @ x
+        x += level.P_cycle @ self.vcycle(level.R_cycle @ r, depth + 1)
         return level.smoother.apply(b, x)
 
     def apply(self, R: np.ndarray) -> np.ndarray:
-        """The preconditioner on each column of ``R`` (shape ``(n, k)``)."""
-        return np.stack([self.vcycle(R[:, j]) for j in range(R.shape[1])], axis=1)
+        """The preconditioner on each column of ``R`` (shape ``(n, k)``), in float64."""
+        out = np.empty(R.shape)
+        for j in range(R.shape[1]):
+            out[:, j] = self.vcycle(np.ascontiguousarray(R[:, j], dtype=self.dtype))
+        return out
 
     def describe(self) -> list[int]:
         """Dofs per level, finest first."""
@@ -217,7 +249,7 @@ def _same_pattern(C: sp.csr_matrix, old: sp.csr_matrix | None) -> sp.csr_matrix:
 class _Columns:
     """``A @ X`` one column at a time (SciPy's sparse product with a block is several times slower)."""
 
-    def __init__(self, A: sp.csr_matrix) -> None:
+    def __init__(self, A) -> None:
         self.A = A
 
     def __matmul__(self, X: np.ndarray) -> np.ndarray:
@@ -249,13 +281,17 @@ class MultigridSolver(LinearSolver):
         What a new matrix rebuilds (see the module docstring).
     rebuild_factor : float
         ``'auto'``: rebuild when a solve needs more than this times the iterations after the last rebuild.
+    threads : int
+        Threads of the large sparse products (0: ``OMP_NUM_THREADS`` when set, else the cores).
+    precision : {'single', 'double'}
+        Arithmetic of the V-cycle; CG, its residuals and the tolerance are always float64.
     """
 
     name = "mg"
 
     def __init__(self, dofs: GridDofs, tol: float = 1e-8, maxiter: int = 300, coarse_max: int = 20_000,
                  levels: int = 0, degree: int = 2, smoothing_ratio: float = 10.0, reuse: str = "never",
-                 rebuild_factor: float = 1.5) -> None:
+                 rebuild_factor: float = 1.5, threads: int = 0, precision: str = "single") -> None:
         super().__init__(tol)
         if not 0 < tol < 1:
             raise FemError(f"mg option tol must be in (0, 1), got {tol!r}")
@@ -269,7 +305,7 @@ class MultigridSolver(LinearSolver):
         self.maxiter = maxiter
         self.reuse = reuse
         self.rebuild_factor = float(rebuild_factor)
-        self.hierarchy = Hierarchy(dofs, coarse_max, levels, degree, smoothing_ratio)
+        self.hierarchy = Hierarchy(dofs, coarse_max, levels, degree, smoothing_ratio, threads, precision)
         self._baseline: int | None = None
         self._stale = True
         self.rebuilds = 0
@@ -287,7 +323,8 @@ class MultigridSolver(LinearSolver):
     def _solve(self, b: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, int]:
         cols = b[:, None] if b.ndim == 1 else b
         start = None if x0 is None else (x0[:, None] if x0.ndim == 1 else x0)
-        x, iterations, ok = block_pcg(_Columns(self.A), cols, self.hierarchy.apply, self.tol, self.maxiter, start)
+        product = _Columns(self.hierarchy.fine_product)
+        x, iterations, ok = block_pcg(product, cols, self.hierarchy.apply, self.tol, self.maxiter, start)
         self._failure = "" if ok else f"CG reached maxiter = {self.maxiter}"
         if self.reuse == "auto":
             if self._baseline is None:

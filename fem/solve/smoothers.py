@@ -25,8 +25,9 @@ part of the spectrum and leaves the lower part to the coarse grid. Because
 
 :math:`\lambda_{hi}` is a power-iteration estimate of the largest eigenvalue of
 :math:`D^{-1}A` times a safety factor, never above the Gershgorin bound
-:math:`\max_i \sum_j |a_{ij}|/a_{ii}`; the iteration starts from the last
-estimate's vector, so a slowly changing matrix needs few steps.
+:math:`\max_i \sum_j |a_{ij}|/a_{ii}`. The iteration starts from the same
+seeded vector for every matrix, so the smoother is a function of the matrix
+alone (a resumed optimisation solves as the uninterrupted one did).
 """
 
 from __future__ import annotations
@@ -61,19 +62,22 @@ class ChebyshevSmoother:
         self.ratio = float(ratio)
         self.safety = float(safety)
         self.power_steps = int(power_steps)
-        self.A: sp.csr_matrix | None = None
+        self.A = None
         self.dinv: np.ndarray | None = None
         self.hi = self.lo = 0.0
-        self._vector: np.ndarray | None = None
 
-    def prepare(self, A: sp.csr_matrix) -> None:
-        """Take a new matrix: its inverse diagonal and spectral interval."""
+    def prepare(self, A: sp.csr_matrix, product=None) -> None:
+        """Take a new matrix: its inverse diagonal and spectral interval.
+
+        ``product``: what computes ``A @ x`` (e.g. :class:`fem.solve.parallel.RowBlocks`), ``A`` itself by default.
+        """
         diag = A.diagonal()
         if not np.all(diag > 0):
             raise FemError("multigrid: a level's matrix has a diagonal entry that is not positive (the matrix is not "
                            "positive definite, or a dof has no stiffness at all)")
-        self.A = A
-        self.dinv = 1.0 / diag
+        self.A = A if product is None else product
+        dtype = getattr(getattr(product, "A", A), "dtype", A.dtype)
+        self.dinv = (1.0 / diag).astype(dtype)
         self.hi = self.safety * self._largest_eigenvalue(A)
         self.lo = self.hi / self.ratio
 
@@ -82,17 +86,15 @@ class ChebyshevSmoother:
         n = A.shape[0]
         abs_sums = np.asarray(abs(A).sum(axis=1)).ravel()
         gershgorin = float(np.max(abs_sums * self.dinv))
-        x = self._vector if self._vector is not None and self._vector.size == n else \
-            np.random.default_rng(0).standard_normal(n)
+        x = np.random.default_rng(0).standard_normal(n).astype(self.dinv.dtype)
         lam = 0.0
         for _ in range(self.power_steps):
-            y = self.dinv * (A @ x)
+            y = self.dinv * (self.A @ x)
             norm = np.linalg.norm(y)
             if norm == 0:
                 break
-            lam = norm / np.linalg.norm(x)
+            lam = float(norm / np.linalg.norm(x))
             x = y / norm
-        self._vector = x
         return min(lam, gershgorin / self.safety) if lam > 0 else gershgorin / self.safety
 
     def apply(self, b: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:

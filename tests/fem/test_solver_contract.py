@@ -382,8 +382,8 @@ def test_amg_keeps_or_rebuilds_its_hierarchy_as_its_reuse_option_says(reuse, reb
         solver.prepare((scale * A).tocsr())
         x, info = solver.solve(b)
         assert info.converged and _relative_residual(scale * A, x, b) <= solver.tol
-        hierarchies.append(id(solver.ml))
-    assert solver.rebuilds == rebuilds and len(set(hierarchies)) == rebuilds
+        hierarchies.append(solver.ml)  # the objects, not their ids: a freed hierarchy's id can be reused
+    assert solver.rebuilds == rebuilds and len({id(h) for h in hierarchies}) == rebuilds
 
 
 def test_amg_builds_its_whole_preconditioner_in_prepare(monkeypatch):
