@@ -190,8 +190,9 @@ def main(argv: list[str] | None = None) -> int:
             (report / r["campaign"] / "rounds.json").write_text((folder / "rounds.json").read_text())
     d, b, a = (arms[x]["best_force_N"] for x in ("d", "b", "a"))
     ratio_db, ratio_da = ratio_summary(d, b), ratio_summary(d, a)
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), "unknown CPU") if Path("/proc/cpuinfo").is_file() else "unknown CPU"
+    from experiments.bench.machine import cpu_model
+
+    cpu = cpu_model()
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=ROOT).stdout.strip()
     given = sys.argv[1:] if argv is None else argv

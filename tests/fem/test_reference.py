@@ -18,12 +18,19 @@ REFERENCE = {
 }
 
 
+@pytest.mark.parametrize("solver", ["scene", "mg"])
 @pytest.mark.parametrize("name", sorted(REFERENCE))
-def test_first_iteration_compliance_matches_peer_code(name: str, capsys: pytest.CaptureFixture) -> None:
-    code = main(["analyze", str(SCENES / f"{name}.toml"), "--json"])
+def test_first_iteration_compliance_matches_peer_code(name: str, solver: str, capsys: pytest.CaptureFixture) -> None:
+    """With the scene's own solver, and with the multigrid CG chosen on the command line (``--solver mg``; these
+    grids have fewer dofs than its ``coarse_max``, so its hierarchy is one factorised level and CG: several levels
+    are checked in ``test_multigrid.py``)."""
+    choice = ["--solver", solver] if solver != "scene" else []
+    code = main(["analyze", str(SCENES / f"{name}.toml"), "--json", *choice])
     out = json.loads(capsys.readouterr().out)
     assert code == 0
     assert out["converged"]
+    if solver == "mg":
+        assert all(s["method"].startswith("mg:") for s in out["solves"])
     assert out["strain_energy"] == pytest.approx(REFERENCE[name], rel=1e-6)
     for key in ("output_displacement_mm", "energy_loss", "volume_fractions", "solves"):
         assert key in out
