@@ -18,7 +18,7 @@ Backends
     Geometric multigrid-preconditioned CG on the scene's structured grid
     (:mod:`fem.solve.multigrid`): Galerkin coarse levels by linear interpolation,
     Chebyshev-Jacobi smoothing, a factorised coarsest level. Options: ``tol``
-    (1e-8, relative residual), ``maxiter`` (300), ``coarse_max`` (20000 dofs on the
+    (1e-7, relative residual), ``maxiter`` (300), ``coarse_max`` (20000 dofs on the
     coarsest level), ``levels`` (0: by ``coarse_max``), ``degree`` (2 smoothing
     steps), ``smoothing_ratio`` (10), ``reuse`` ('never' | 'always' | 'auto'),
     ``rebuild_factor`` (1.5), ``threads`` (0: ``OMP_NUM_THREADS`` or the cores), ``precision``
@@ -45,7 +45,7 @@ _DIRECT_DEFAULTS = {"backend": "auto", "tol": 1e-10, "precision": "auto", "refin
                     "polish": 3, "retry_single": 10}
 _AMG_DEFAULTS = {"tol": 1e-8, "maxiter": 500, "strength": ("symmetric", {"theta": 0.0}), "reuse": "auto",
                  "rebuild_factor": 1.5, "max_coarse": 1000}
-_MG_DEFAULTS = {"tol": 1e-8, "maxiter": 300, "coarse_max": 20_000, "levels": 0, "degree": 2, "smoothing_ratio": 10.0,
+_MG_DEFAULTS = {"tol": 1e-7, "maxiter": 300, "coarse_max": 20_000, "levels": 0, "degree": 2, "smoothing_ratio": 10.0,
                 "reuse": "never", "rebuild_factor": 1.5, "threads": 0, "precision": "single"}
 
 

@@ -21,15 +21,13 @@ a fixed SPD operator, so plain CG applies. Several right-hand sides (the
 forward solve and an adjoint) run as independent CG iterations that share
 each preconditioner call and stop one by one.
 
-Why a large coarse level: on crisp 0/1 designs the solid walls are one to
-three fine cells thin, and the eight-times coarser level of each coarsening
-sees them only as a smeared stiffness. Measured on the paper mesh (101,634
-free dofs, a thresholded CPPN design, relative residual 1e-8): 26 CG
-iterations with two levels (a 15,288-dof coarse factor), 73 with three, 155
-with four; 20-25 on the uniform start whatever the depth. The coarse factor
-of two levels costs 0.15-0.3 s, a fifth of the fine factor's time and 1 %
-of its memory; see ``docs/method.md`` (linear solvers) for the measured
-trade.
+Why few levels and a large coarse level: on crisp 0/1 designs the solid walls
+are one to three fine cells thin, and each coarsening sees them only as a
+smeared stiffness; the iteration count on such designs grows quickly with
+every level below the first, while a coarsest level of ~15k dofs factorises
+in a fraction of the fine factor's time and memory. ``coarse_max`` sets the
+trade; ``docs/method.md`` (linear solvers) gives the measurements behind the
+default.
 
 Recycling
 ---------
@@ -44,7 +42,10 @@ Recycling
   than ``rebuild_factor`` times the iterations of the first solve after the last
   rebuild, or misses its tolerance.
 
-Solves start from ``x0`` when given (the previous design's displacement).
+The default is ``'never'``: an optimiser step changes the void's modulus by
+orders of magnitude, and coarse levels of an earlier design then slow CG more
+than their rebuild costs (``docs/method.md``). Solves start from ``x0`` when
+given (the previous design's displacement and output adjoint).
 """
 
 from __future__ import annotations
@@ -289,7 +290,7 @@ class MultigridSolver(LinearSolver):
 
     name = "mg"
 
-    def __init__(self, dofs: GridDofs, tol: float = 1e-8, maxiter: int = 300, coarse_max: int = 20_000,
+    def __init__(self, dofs: GridDofs, tol: float = 1e-7, maxiter: int = 300, coarse_max: int = 20_000,
                  levels: int = 0, degree: int = 2, smoothing_ratio: float = 10.0, reuse: str = "never",
                  rebuild_factor: float = 1.5, threads: int = 0, precision: str = "single") -> None:
         super().__init__(tol)

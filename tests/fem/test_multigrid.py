@@ -143,7 +143,7 @@ def test_reuse_keeps_the_coarse_levels_and_rebuilds_them_when_asked() -> None:
         for scale in (1.0, 1.5, 2.0):
             solver.prepare((scale * A).tocsr())
             x, info = solver.solve(b)
-            assert info.converged and np.linalg.norm(scale * (A @ x) - b) <= 1e-8 * np.linalg.norm(b)
+            assert info.converged and np.linalg.norm(scale * (A @ x) - b) <= solver.tol * np.linalg.norm(b)
         assert solver.rebuilds == rebuilds
 
 
@@ -192,3 +192,23 @@ def test_gradients_through_the_mg_path_match_finite_differences() -> None:
     x = rng.uniform(0.2, 0.9, size=(2, model.grid.n_elements))
     assert model.evaluate(x).solves[0]["method"].startswith("mg:")
     _check(model, x, rng, solve_tol=1e-12)
+
+
+def test_the_default_tolerance_keeps_values_to_1e_6_and_gradients_to_1e_5() -> None:
+    """The default tol (1e-7) is what optimisation runs use: on a random 0/1 design (floating islands, an output
+    edge in void: harder than any optimised design) its values agree with the direct solve to 1e-6 and its
+    gradients with the tight-tolerance ones (checked against finite differences above) to 1e-5 of their largest
+    entry. At tol 1e-6 this design's D was off by 2.7e-5."""
+    data = small_gripper(3, 3, shape=[6, 4, 10])
+    direct = Model(scene_from_dict(data), elastic_solver=DOUBLE, pressure_solver=DOUBLE)
+    tight = Model(scene_from_dict(data), elastic_solver=MG, pressure_solver=MG)
+    default = Model(scene_from_dict(data), elastic_solver=("mg", {"coarse_max": 60}),
+                    pressure_solver=("mg", {"coarse_max": 60}))
+    assert default.elastic_solver.tol == 1e-7
+    x = _thresholded(direct, 7)
+    a, t, d = direct.evaluate(x), tight.evaluate(x), default.evaluate(x)
+    assert d.converged, d.reason
+    for name in ("strain_energy_mJ", "output_displacement_mm", "energy_loss"):
+        assert getattr(d, name) == pytest.approx(getattr(a, name), rel=1e-6), name
+    for name, g in t.gradients.items():
+        np.testing.assert_allclose(d.gradients[name], g, rtol=0, atol=1e-5 * np.abs(g).max())
