@@ -22,7 +22,8 @@ Backends
     coarsest level), ``levels`` (0: by ``coarse_max``), ``degree`` (2 smoothing
     steps), ``smoothing_ratio`` (10), ``reuse`` ('never' | 'always' | 'auto'),
     ``rebuild_factor`` (1.5), ``threads`` (0: ``OMP_NUM_THREADS`` or the cores), ``precision``
-    ('single' | 'double': the V-cycle's arithmetic; CG is float64).
+    ('single' | 'double': the V-cycle's arithmetic; CG is float64), ``engine`` ('auto' | 'scipy' | 'torch': where CG
+    and the cycle run; 'auto' is torch from 50,000 dofs on), ``device`` ('auto' | 'cpu' | 'cuda', for the torch engine).
 ``'auto'``
     ``'direct'`` (the robust choice for every design the optimiser visits).
 """
@@ -46,7 +47,8 @@ _DIRECT_DEFAULTS = {"backend": "auto", "tol": 1e-10, "precision": "auto", "refin
 _AMG_DEFAULTS = {"tol": 1e-8, "maxiter": 500, "strength": ("symmetric", {"theta": 0.0}), "reuse": "auto",
                  "rebuild_factor": 1.5, "max_coarse": 1000}
 _MG_DEFAULTS = {"tol": 1e-7, "maxiter": 300, "coarse_max": 20_000, "levels": 0, "degree": 2, "smoothing_ratio": 10.0,
-                "reuse": "never", "rebuild_factor": 1.5, "threads": 0, "precision": "single"}
+                "reuse": "never", "rebuild_factor": 1.5, "threads": 0, "precision": "single",
+                "engine": "auto", "device": "auto"}
 
 
 def make_solver(option: SolverOption, near_nullspace: np.ndarray | None = None,

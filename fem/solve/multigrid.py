@@ -62,6 +62,16 @@ from fem.solve.refine import block_pcg
 from fem.solve.smoothers import ChebyshevSmoother
 from fem.solve.transfer import GridDofs, grid_prolongation
 
+#: ``engine = 'auto'`` runs CG in torch from this many dofs on (the paper mesh: 101,634 elastic, 29,400 Darcy dofs).
+TORCH_MIN_DOFS = 50_000
+
+
+def _has_torch() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("torch") is not None
+
+
 #: Levels at most, whatever ``coarse_max`` (a 2**9 coarsening of any grid this project meshes is one cell).
 MAX_LEVELS = 10
 
@@ -286,14 +296,33 @@ class MultigridSolver(LinearSolver):
         Threads of the large sparse products (0: ``OMP_NUM_THREADS`` when set, else the cores).
     precision : {'single', 'double'}
         Arithmetic of the V-cycle; CG, its residuals and the tolerance are always float64.
+    engine : {'auto', 'scipy', 'torch'}
+        Where CG and the V-cycle run: SciPy on the CPU, or torch (:mod:`fem.solve.torch_cycle`) on ``device``; the
+        hierarchy is built by SciPy either way. ``'auto'``: torch for systems of at least
+        :data:`TORCH_MIN_DOFS` dofs (its block products read a matrix once for all right-hand sides and use every
+        core), SciPy below (where copying the levels to torch costs more than it saves).
+    device : {'auto', 'cpu', 'cuda'}
+        ``engine = 'torch'``: the torch device (``'auto'``: CUDA when present, else the CPU).
     """
 
     name = "mg"
 
     def __init__(self, dofs: GridDofs, tol: float = 1e-7, maxiter: int = 300, coarse_max: int = 20_000,
                  levels: int = 0, degree: int = 2, smoothing_ratio: float = 10.0, reuse: str = "never",
-                 rebuild_factor: float = 1.5, threads: int = 0, precision: str = "single") -> None:
+                 rebuild_factor: float = 1.5, threads: int = 0, precision: str = "single", engine: str = "auto",
+                 device: str = "auto") -> None:
         super().__init__(tol)
+        if engine not in ("auto", "scipy", "torch"):
+            raise FemError(f"mg option engine must be 'auto', 'scipy' or 'torch', got {engine!r}")
+        if engine == "auto":
+            engine = "torch" if int(np.count_nonzero(dofs.free)) >= TORCH_MIN_DOFS and _has_torch() else "scipy"
+        if device not in ("auto", "cpu", "cuda"):
+            raise FemError(f"mg option device must be 'auto', 'cpu' or 'cuda', got {device!r}")
+        self._torch = None
+        if engine == "torch":
+            from fem.solve.torch_cycle import TorchCycle, resolve_device
+
+            self._torch = TorchCycle(resolve_device(device), single=(precision == "single"))
         if not 0 < tol < 1:
             raise FemError(f"mg option tol must be in (0, 1), got {tol!r}")
         for key, value, low in (("maxiter", maxiter, 1), ("coarse_max", coarse_max, 1), ("levels", levels, 0)):
@@ -320,12 +349,17 @@ class MultigridSolver(LinearSolver):
             self._baseline = None
         else:
             self.hierarchy.replace_finest(A)
+        if self._torch is not None:
+            self._torch.load(self.hierarchy)
 
     def _solve(self, b: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, int]:
         cols = b[:, None] if b.ndim == 1 else b
         start = None if x0 is None else (x0[:, None] if x0.ndim == 1 else x0)
-        product = _Columns(self.hierarchy.fine_product)
-        x, iterations, ok = block_pcg(product, cols, self.hierarchy.apply, self.tol, self.maxiter, start)
+        if self._torch is not None:
+            x, iterations, ok = self._torch.pcg(cols, start, self.tol, self.maxiter)
+        else:
+            product = _Columns(self.hierarchy.fine_product)
+            x, iterations, ok = block_pcg(product, cols, self.hierarchy.apply, self.tol, self.maxiter, start)
         self._failure = "" if ok else f"CG reached maxiter = {self.maxiter}"
         if self.reuse == "auto":
             if self._baseline is None:
@@ -336,7 +370,10 @@ class MultigridSolver(LinearSolver):
 
     def solve(self, b: np.ndarray, x0: np.ndarray | None = None):
         """:meth:`LinearSolver.solve`, naming the levels in the method and the iteration cap in a failure."""
-        self.name = "mg:" + "/".join(str(n) for n in self.hierarchy.describe()) + f":{self.hierarchy.coarse.method}"
+        engine = "" if self._torch is None else f":torch-{self._torch.device}"
+        coarse = "dense-cholesky" if self._torch is not None and self._torch.device != "cpu" else \
+            self.hierarchy.coarse.method
+        self.name = "mg:" + "/".join(str(n) for n in self.hierarchy.describe()) + f":{coarse}{engine}"
         x, info = super().solve(b, x0)
         if not info.converged and self._failure:
             info.reason = f"{info.reason} ({self._failure})"

@@ -212,3 +212,54 @@ def test_the_default_tolerance_keeps_values_to_1e_6_and_gradients_to_1e_5() -> N
         assert getattr(d, name) == pytest.approx(getattr(a, name), rel=1e-6), name
     for name, g in t.gradients.items():
         np.testing.assert_allclose(d.gradients[name], g, rtol=0, atol=1e-5 * np.abs(g).max())
+
+
+# --- the torch engine --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("precision", ["single", "double"])
+def test_the_torch_engine_runs_the_same_cg(precision: str) -> None:
+    pytest.importorskip("torch")
+    A, dofs = _elastic(6, _crisp(1e9))
+    b = np.random.default_rng(2).standard_normal((A.shape[0], 2))
+    results = {}
+    for engine in ("scipy", "torch"):
+        solver = make_solver(("mg", {"coarse_max": 100, "tol": 1e-10, "engine": engine, "device": "cpu",
+                                     "precision": precision}), grid_dofs=dofs)
+        solver.prepare(A)
+        x, info = solver.solve(b, x0=0.5 * b)
+        assert info.converged and info.relative_residual <= 1e-10, info
+        results[engine] = (x, info)
+    assert results["torch"][1].method.endswith(":torch-cpu") and not results["scipy"][1].method.endswith("cpu")
+    assert abs(results["torch"][1].iterations - results["scipy"][1].iterations) <= 2
+    exact = spla.spsolve(A.tocsc(), b)
+    np.testing.assert_allclose(results["torch"][0], exact, rtol=0, atol=1e-6 * np.abs(exact).max())
+
+
+def test_the_engine_is_chosen_by_size_and_a_missing_device_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("torch")
+    import torch
+
+    import fem.solve.multigrid as multigrid
+
+    A, dofs = _elastic(2)
+    assert make_solver("mg", grid_dofs=dofs)._torch is None  # 'auto' below TORCH_MIN_DOFS: SciPy
+    monkeypatch.setattr(multigrid, "TORCH_MIN_DOFS", A.shape[0])
+    assert make_solver("mg", grid_dofs=dofs)._torch is not None  # from TORCH_MIN_DOFS on: torch
+    if not torch.cuda.is_available():
+        with pytest.raises(FemError, match="no CUDA device"):
+            make_solver(("mg", {"engine": "torch", "device": "cuda"}), grid_dofs=dofs)
+    with pytest.raises(FemError, match="engine"):
+        make_solver(("mg", {"engine": "jax"}), grid_dofs=dofs)
+
+
+def test_the_torch_engine_on_cuda_agrees_with_scipy() -> None:
+    torch = pytest.importorskip("torch")
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device here")
+    A, dofs = _elastic(6, _crisp(1e9))
+    b = np.random.default_rng(3).standard_normal(A.shape[0])
+    solver = make_solver(("mg", {"coarse_max": 100, "tol": 1e-10, "engine": "torch", "device": "cuda"}), grid_dofs=dofs)
+    solver.prepare(A)
+    x, info = solver.solve(b)
+    assert info.converged and "dense-cholesky" in info.method and info.method.endswith("torch-cuda")
+    exact = spla.spsolve(A.tocsc(), b)
+    np.testing.assert_allclose(x, exact, rtol=0, atol=1e-6 * np.abs(exact).max())

@@ -85,7 +85,8 @@ VARIANTS: dict[str, list[tuple[str, dict]]] = {
     # a hierarchy of several levels on these small matrices (the default max_coarse makes one level)
     "amg": [("multilevel", {"max_coarse": 30})],
     # three levels on these small grids (the default coarse_max factorises the fine level)
-    "mg": [("multilevel", {"coarse_max": 20}), ("reused", {"coarse_max": 20, "reuse": "always"})],
+    "mg": [("multilevel", {"coarse_max": 20}), ("reused", {"coarse_max": 20, "reuse": "always"}),
+           ("torch", {"coarse_max": 20, "engine": "torch", "device": "cpu"})],
 }
 
 BACKENDS = [(name, {}, name) for name in registered_names()]
