@@ -10,7 +10,7 @@ after the other (never beside each other):
   stiffness contrast is highest.
 
 The arms are decided here: ``mg`` is the scene with ``solver = 'mg'`` (default options) for the elastic and the
-Darcy system, ``direct`` the scene's own (PARDISO, precision 'auto'); ``--modes`` adds ``naive`` (COO assembly
+Darcy system, ``direct`` with ``solver = 'direct'`` (PARDISO, precision 'auto'; the scene itself says 'auto'); ``--modes`` adds ``naive`` (COO assembly
 and a fresh direct solver per solve, the reference of the earlier benchmark). The same MMA settings, start and
 iteration counts for every arm. Prints JSON (and writes ``--json`` when given) with, in ``summary``:
 
@@ -61,9 +61,7 @@ def _run(mode: str, phase: str, iterations: int, queue) -> None:
     from fem.scene import load_scene
     from loop.cli import with_solver
 
-    scene = load_scene(SCENE)
-    if mode == "mg":
-        scene = with_solver(scene, "mg")
+    scene = with_solver(load_scene(SCENE), "mg" if mode == "mg" else "direct")
     model = Model(scene, naive=(mode == "naive"))
     x0 = scene.uniform_design() if phase == "uniform" else np.load(LATE_DESIGN)["x"]
     settings = Settings(cost="lin", n=1.0, max_iter=iterations, move=0.1, change_tol=1e-9)

@@ -124,9 +124,10 @@ class FidelityLevel:
     max_iter : int
         The optimiser's iteration cap on this level.
     solver : option
-        Linear solver of the elastic and the pressure problem (``'direct'`` or ``('direct', {...})``).
+        Linear solver of the elastic and the pressure problem (``'direct'``, ``('direct', {...})``, or ``'auto'``:
+        the multigrid CG for systems of 50,000 dofs and more, the direct factor below; :mod:`fem.solve`).
     solver_tol : float
-        The relative residual (float64 factor: the backward error) the solves reach.
+        The relative residual the elastic solve reaches (a float64 factor: the backward error).
     pressure : {'darcy', 'fixed'}
         The default pressure model.
     models : str
@@ -148,8 +149,8 @@ LEVELS: dict[str, FidelityLevel] = {lv.name: lv for lv in (
     FidelityLevel("2d", 2, 2.0, 150, ("direct", {"precision": "double"}), 1e-10, "darcy",
                   "2D plane-strain (x, z) section at 2 mm, thickness = depth: an extruded design with sealed ends"),
     FidelityLevel("4mm", 3, 4.0, 150, "direct", 1e-8, "darcy", "3D at 4 mm (12 x 12 x 25 hexes on the gripper)"),
-    FidelityLevel("2mm", 3, 2.0, 200, "direct", 1e-8, "darcy", "3D at 2 mm, the paper mesh (25 x 25 x 50 hexes)"),
-    FidelityLevel("1mm", 3, 1.0, 300, "direct", 1e-8, "darcy", "3D at 1 mm (50 x 50 x 100 = 250,000 hexes)"),
+    FidelityLevel("2mm", 3, 2.0, 200, "auto", 1e-7, "darcy", "3D at 2 mm, the paper mesh (25 x 25 x 50 hexes)"),
+    FidelityLevel("1mm", 3, 1.0, 300, "auto", 1e-7, "darcy", "3D at 1 mm (50 x 50 x 100 = 250,000 hexes)"),
 )}
 
 

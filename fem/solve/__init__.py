@@ -25,7 +25,10 @@ Backends
     ('single' | 'double': the V-cycle's arithmetic; CG is float64), ``engine`` ('auto' | 'scipy' | 'torch': where CG
     and the cycle run; 'auto' is torch from 50,000 dofs on), ``device`` ('auto' | 'cpu' | 'cuda', for the torch engine).
 ``'auto'``
-    ``'direct'`` (the robust choice for every design the optimiser visits).
+    ``'mg'`` for systems of at least :data:`AUTO_MG_DOFS` free dofs, ``'direct'`` below, each with its
+    defaults (no options): measured, one optimisation iteration of the paper mesh (101,634 elastic dofs)
+    took 1.4-1.6x less time with ``'mg'`` than with ``'direct'`` in both its grey and crisp phases, to the
+    same cost; at 4 mm (13,182 dofs) ``'mg'`` would be its coarsest level alone, a factor and CG.
 """
 
 from __future__ import annotations
@@ -41,6 +44,9 @@ from fem.solve.transfer import GridDofs
 
 __all__ = ["AMGSolver", "DirectSolver", "GridDofs", "LinearSolver", "MultigridSolver", "SolveInfo", "SolverOption",
            "make_solver", "rigid_body_modes"]
+
+#: ``'auto'`` chooses ``'mg'`` from this many free dofs on.
+AUTO_MG_DOFS = 50_000
 
 _DIRECT_DEFAULTS = {"backend": "auto", "tol": 1e-10, "precision": "auto", "refine_tol": 1e-8, "max_refine": 6,
                     "polish": 3, "retry_single": 10}
@@ -58,7 +64,13 @@ def make_solver(option: SolverOption, near_nullspace: np.ndarray | None = None,
     ``grid_dofs`` (the structured grid and free dofs of the system) is what ``'mg'`` coarsens.
     """
     name, kwargs = parse_option(option, field)
-    if name in ("direct", "auto"):
+    if name == "auto":
+        if kwargs:
+            raise FemError(f"{field}: 'auto' takes no options (it picks 'direct' or 'mg' with their defaults); name "
+                           "the solver to give options, e.g. ['mg', {{tol = 1e-8}}]")
+        large = grid_dofs is not None and int(np.count_nonzero(grid_dofs.free)) >= AUTO_MG_DOFS
+        name = "mg" if large else "direct"
+    if name == "direct":
         return DirectSolver(**check_kwargs(kwargs, _DIRECT_DEFAULTS, f"{field} 'direct'"))
     if name == "amg":
         return AMGSolver(near_nullspace=near_nullspace, **check_kwargs(kwargs, _AMG_DEFAULTS, f"{field} 'amg'"))

@@ -55,8 +55,8 @@ def _csr(A: sp.csr_matrix, dtype: Any, device: str):
     torch = _torch()
     with warnings.catch_warnings():  # "sparse CSR tensor support is in beta state": the API used here is stable
         warnings.simplefilter("ignore", UserWarning)
-        return torch.sparse_csr_tensor(torch.from_numpy(A.indptr.astype(np.int64)),
-                                       torch.from_numpy(A.indices.astype(np.int64)),
+        return torch.sparse_csr_tensor(torch.from_numpy(A.indptr.astype(np.int32)),
+                                       torch.from_numpy(A.indices.astype(np.int32)),
                                        torch.from_numpy(np.ascontiguousarray(A.data)).to(dtype),
                                        size=A.shape, device=device)
 

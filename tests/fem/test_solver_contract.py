@@ -346,10 +346,20 @@ def test_every_backend_class_is_built_by_a_registered_name():
     assert {"direct", "amg", "mg"} <= set(registered_names())
 
 
-@pytest.mark.parametrize("name", registered_names())
+@pytest.mark.parametrize("name", [n for n in registered_names() if n != "auto"])
 def test_unknown_options_are_refused_naming_the_valid_ones(name):
     with pytest.raises(FemError, match=r"unknown option\(s\) \['bogus'\]; valid options are \["):
         make_solver((name, {"bogus": 1}))
+
+
+def test_auto_takes_no_options_and_picks_by_size():
+    with pytest.raises(FemError, match="'auto' takes no options"):
+        make_solver(("auto", {"tol": 1e-8}))
+    A, _, dofs = elasticity()
+    assert isinstance(make_solver("auto", grid_dofs=dofs), DirectSolver)  # 162 free dofs
+    big = GridDofs((30, 30, 30), 3, np.ones(3 * 31**3, dtype=bool))  # 89,373 dofs
+    assert isinstance(make_solver("auto", grid_dofs=big), MultigridSolver)
+    assert isinstance(make_solver("auto"), DirectSolver)  # no grid: direct
 
 
 def test_the_direct_solver_factorises_once_for_every_right_hand_side(monkeypatch):
