@@ -10,8 +10,9 @@ after the other (never beside each other):
   stiffness contrast is highest.
 
 The arms are decided here: ``mg`` is the scene with ``solver = 'mg'`` (default options) for the elastic and the
-Darcy system, ``direct`` with ``solver = 'direct'`` (PARDISO, precision 'auto'; the scene itself says 'auto'); ``--modes`` adds ``naive`` (COO assembly
-and a fresh direct solver per solve, the reference of the earlier benchmark). The same MMA settings, start and
+Darcy system, ``direct`` with ``solver = 'direct'`` (PARDISO, precision 'auto'; the scene itself says 'auto');
+``--modes`` adds ``naive`` (COO assembly and a fresh direct solver per solve, the reference of the earlier
+benchmark). The same MMA settings, start and
 iteration counts for every arm. Prints JSON (and writes ``--json`` when given) with, in ``summary``:
 
 * ``<mode>_median_s_per_iteration``: the median over both phases' iterations;

@@ -38,3 +38,23 @@ def test_a_run_resumed_at_its_checkpoint_ends_with_the_uninterrupted_design(tmp_
     assert any(s["method"].endswith(":single") and s["iterations"] > 0 for s in whole.evaluation.solves)
     np.testing.assert_array_equal(resumed.x, whole.x)
     assert [h["cost"] for h in resumed.history] == [h["cost"] for h in whole.history]
+
+
+@pytest.mark.parametrize("engine", ["scipy", "torch"])
+def test_a_multigrid_run_resumes_bit_for_bit(tmp_path: Path, engine: str) -> None:
+    """The multigrid CG depends on its warm starts (displacement and output adjoint, both in the checkpoint) and
+    on nothing else it keeps between matrices (reuse 'never', smoother intervals from a fixed seed)."""
+    if engine == "torch":
+        pytest.importorskip("torch")
+    data = small_gripper(3, 2, shape=[6, 4, 8])
+    data["elasticity"]["solver"] = ["mg", {"coarse_max": 60, "engine": engine, "device": "cpu"}]
+    scene = scene_from_dict(data)
+    whole = optimize(scene, scene.uniform_design(), _settings(9), out_dir=tmp_path / "whole", progress=False)
+    first = optimize(scene, scene.uniform_design(), _settings(6), out_dir=tmp_path / "split", progress=False)
+    assert first.iterations == 6
+    scene = scene_from_dict(data)
+    resumed = optimize(scene, scene.uniform_design(), _settings(9), out_dir=tmp_path / "split", progress=False)
+    assert whole.iterations == resumed.iterations == 9
+    assert any(s["method"].startswith("mg:") and s["iterations"] > 0 for s in whole.evaluation.solves)
+    np.testing.assert_array_equal(resumed.x, whole.x)
+    assert [h["cost"] for h in resumed.history] == [h["cost"] for h in whole.history]
