@@ -36,10 +36,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fem.errors import FemError
-from fem.physics.assembly import PatternAssembler, assemble_coo
+from fem.physics.assembly import assemble_coo
 from fem.physics.darcy import coupling_matrix, element_quadratic
 from fem.physics.elements import ElementMatrices
 from fem.physics.filters import DensityFilter
+from fem.physics.stencil import grid_assembler
 from fem.scene import COMPONENTS, Scene
 from fem.solve import GridDofs, SolveInfo, make_solver, rigid_body_modes
 
@@ -146,8 +147,11 @@ class Model:
         self.elements = ElementMatrices(g.h, scene.poisson, scene.formulation, scene.thickness_mm)
         self.filter = DensityFilter(g, scene.filter_radius_mm)
         self._build_boundary_conditions()
-        assembler = _CooAssembler if naive else PatternAssembler
-        self.elastic_assembler = assembler(g.element_dofs, g.n_dofs, self.free_u, [self.elements.stiffness])
+        if naive:
+            self.elastic_assembler = _CooAssembler(g.element_dofs, g.n_dofs, self.free_u, [self.elements.stiffness])
+        else:
+            self.elastic_assembler = grid_assembler(g.shape, g.dim, g.element_dofs, g.n_dofs, self.free_u,
+                                                    [self.elements.stiffness])
         self._elastic_option = elastic_solver if elastic_solver is not None else scene.elastic_solver
         modes = rigid_body_modes(g.node_coords)[self.free_u]
         self._modes = modes
@@ -155,14 +159,13 @@ class Model:
         self.elastic_solver = make_solver(self._elastic_option, modes, "elasticity.solver", self._grid_dofs["elastic"])
         self.darcy = scene.darcy
         if self.darcy is not None:
-            self.pressure_assembler = assembler(
-                g.element_nodes, g.n_nodes, self.free_p, [self.elements.conductance, self.elements.drainage]
-            )
+            terms = [self.elements.conductance, self.elements.drainage]
+            self.pressure_assembler = (_CooAssembler(g.element_nodes, g.n_nodes, self.free_p, terms) if naive else
+                                       grid_assembler(g.shape, 1, g.element_nodes, g.n_nodes, self.free_p, terms))
             self._pressure_option = pressure_solver if pressure_solver is not None else scene.pressure_solver
             self._grid_dofs["pressure"] = GridDofs(g.shape, 1, self.free_p)
             self.pressure_solver = make_solver(self._pressure_option, None, "darcy.solver", self._grid_dofs["pressure"])
             self.T = coupling_matrix(g.element_dofs, g.element_nodes, g.n_dofs, g.n_nodes, self.elements.coupling)
-            self.T_t = self.T.T.tocsr()
         self._last_u: np.ndarray | None = None
         self._last_w: np.ndarray | None = None  # the output adjoint, the warm start of the next one
         self._spring = self._output_spring()
@@ -363,7 +366,9 @@ class Model:
             el_kd = element_quadratic(np.ones(g.n_elements), pe, pe, em.drainage)
             energy_loss = float(kc @ el_kp + dc @ el_kd)
 
-        # elasticity: forward and (if needed) the output adjoint in one factor
+        # elasticity: forward and (if needed) the output adjoint in one factor; the last matrix and what the solver
+        # built from it go first, so that two of them never share the memory (1.1 GB at 1 mm)
+        self.elastic_solver.release()
         K = self.elastic_assembler.assemble(E)
         if self._spring is not None:
             K = self._add_spring(K)
@@ -398,7 +403,7 @@ class Model:
                 wanted.remove("output_displacement")
             if wanted:
                 cols = {"strain_energy": 2.0 * u, "output_displacement": w}  # -lambda_u
-                rhs_p = np.stack([(self.T_t @ cols[n])[self.free_p] for n in wanted], axis=1)
+                rhs_p = np.stack([(self.T.T @ cols[n])[self.free_p] for n in wanted], axis=1)  # a CSC view, no copy
                 sol_p, info = self._solve("pressure", A, rhs_p, new_matrix=False)
                 infos += info
                 for j, n in enumerate(wanted):

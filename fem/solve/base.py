@@ -107,6 +107,12 @@ class LinearSolver(ABC):
         self._setup(A)
         self._pending_setup += time.perf_counter() - t0
 
+    def release(self) -> None:
+        """Drop the matrix and what was built from it that the next :meth:`prepare` rebuilds anyway (what it can
+        reuse, such as a symbolic analysis or a warm start, is kept); a solve before the next ``prepare`` is an
+        error."""
+        self.A = None
+
     @abstractmethod
     def _setup(self, A: sp.csr_matrix) -> None: ...
 

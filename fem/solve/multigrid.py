@@ -166,6 +166,7 @@ class Hierarchy:
         self.levels: list[_Level] = []
         self.coarse = CoarseFactor()
         self._transfers: list[tuple[sp.csr_matrix, sp.csr_matrix, GridDofs]] = []
+        self._patterns: list[tuple[np.ndarray, np.ndarray, tuple]] = []
         self._smoothers = [self._smoother()]
 
     def _smoother(self) -> ChebyshevSmoother:
@@ -191,8 +192,8 @@ class Hierarchy:
         if A.shape[0] != int(np.count_nonzero(self.fine.free)):
             raise FemError(f"multigrid: the matrix has {A.shape[0]} rows, the grid has "
                            f"{int(np.count_nonzero(self.fine.free))} free dofs")
-        old = self.levels
-        self.levels = []
+        self.release()  # two hierarchies never share the memory; the coarse patterns stay (_same_pattern)
+        old = self._patterns
         level = _Level(A, self.fine, self._smoothers[0], self.threads, self.dtype)
         self._set_fine_product(level)
         while True:
@@ -202,13 +203,23 @@ class Hierarchy:
             depth = len(self.levels)
             level.P, level.R, dofs = self._transfer(depth - 1, level.dofs)
             level.P_cycle, level.R_cycle = _cast(level.P, self.dtype), _cast(level.R, self.dtype)
-            coarse_A = _same_pattern(level.R @ (level.A @ level.P), old[depth].A if depth < len(old) else None)
+            coarse_A = _same_pattern(level.R @ (level.A @ level.P), old[depth] if depth < len(old) else None)
             if depth == len(self._smoothers):
                 self._smoothers.append(self._smoother())
             level = _Level(coarse_A, dofs, self._smoothers[depth], self.threads, self.dtype)
         for lv in self.levels[:-1]:
             lv.smoother.prepare(lv.A, lv.product)
         self.coarse.factor(self.levels[-1].A)
+        self._patterns = [(lv.A.indices, lv.A.indptr, lv.A.shape) for lv in self.levels]
+
+    def release(self) -> None:
+        """Drop the levels' matrices and products (the coarse patterns stay, for the next :meth:`build`)."""
+        if self.levels:
+            self._patterns = [(lv.A.indices, lv.A.indptr, lv.A.shape) for lv in self.levels]
+        self.levels = []
+        self.fine_product = None
+        for smoother in self._smoothers:
+            smoother.A = None
 
     def _set_fine_product(self, level: _Level) -> None:
         """``fine_product``: ``A @ x`` with the finest matrix in float64, for the outer CG."""
@@ -246,14 +257,17 @@ class Hierarchy:
         return [lv.A.shape[0] for lv in self.levels]
 
 
-def _same_pattern(C: sp.csr_matrix, old: sp.csr_matrix | None) -> sp.csr_matrix:
-    """``C`` (sorted), written into ``old``'s arrays when the sparsity patterns agree, so that a factor of the
-    coarsest level keeps its symbolic analysis (PARDISO identifies a pattern by its index arrays)."""
+def _same_pattern(C: sp.csr_matrix, old: tuple[np.ndarray, np.ndarray, tuple] | None) -> sp.csr_matrix:
+    """``C`` (sorted), written into the arrays of the old pattern ``(indices, indptr, shape)`` when the two agree,
+    so that a factor of the coarsest level keeps its symbolic analysis (PARDISO identifies a pattern by its index
+    arrays)."""
     C = C.tocsr()
     C.sort_indices()
-    if (old is not None and old.shape == C.shape and old.nnz == C.nnz and np.array_equal(old.indptr, C.indptr)
-            and np.array_equal(old.indices, C.indices)):
-        return sp.csr_matrix((C.data, old.indices, old.indptr), shape=C.shape)
+    if old is not None:
+        indices, indptr, shape = old
+        if (shape == C.shape and indices.size == C.nnz and np.array_equal(indptr, C.indptr)
+                and np.array_equal(indices, C.indices)):
+            return sp.csr_matrix((C.data, indices, indptr), shape=C.shape)
     return C
 
 
@@ -335,14 +349,27 @@ class MultigridSolver(LinearSolver):
         self.maxiter = maxiter
         self.reuse = reuse
         self.rebuild_factor = float(rebuild_factor)
-        self.hierarchy = Hierarchy(dofs, coarse_max, levels, degree, smoothing_ratio, threads, precision)
+        # with the torch engine the SciPy side only builds the levels (and estimates the smoothers' intervals): in
+        # float64, with no float32 copies of its matrices; the torch copies are in the cycle's precision
+        scipy_precision = "double" if self._torch is not None else precision
+        self.hierarchy = Hierarchy(dofs, coarse_max, levels, degree, smoothing_ratio, threads, scipy_precision)
         self._baseline: int | None = None
         self._stale = True
         self.rebuilds = 0
         self._failure = ""
 
+    def release(self) -> None:
+        """:meth:`LinearSolver.release`; with ``reuse = 'never'`` the whole hierarchy goes (not its coarse patterns)."""
+        super().release()
+        if self.reuse == "never":
+            self.hierarchy.release()
+            if self._torch is not None:
+                self._torch.release()
+
     def _setup(self, A: sp.csr_matrix) -> None:
         if self._stale or self.reuse == "never" or not self.hierarchy.levels:
+            if self._torch is not None:
+                self._torch.release()
             self.hierarchy.build(A)
             self.rebuilds += 1
             self._stale = False

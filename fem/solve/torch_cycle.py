@@ -55,8 +55,8 @@ def _csr(A: sp.csr_matrix, dtype: Any, device: str):
     torch = _torch()
     with warnings.catch_warnings():  # "sparse CSR tensor support is in beta state": the API used here is stable
         warnings.simplefilter("ignore", UserWarning)
-        return torch.sparse_csr_tensor(torch.from_numpy(A.indptr.astype(np.int32)),
-                                       torch.from_numpy(A.indices.astype(np.int32)),
+        return torch.sparse_csr_tensor(torch.from_numpy(A.indptr.astype(np.int32, copy=False)),
+                                       torch.from_numpy(A.indices.astype(np.int32, copy=False)),
                                        torch.from_numpy(np.ascontiguousarray(A.data)).to(dtype),
                                        size=A.shape, device=device)
 
@@ -80,10 +80,14 @@ class TorchCycle:
         self._coarse_numpy = None
         self._chol = None
 
+    def release(self) -> None:
+        """Drop the device copies (before the hierarchy is rebuilt, so that two never coexist)."""
+        self.levels, self.fine, self._chol, self._coarse_numpy = [], None, None, None
+
     def load(self, hierarchy) -> None:
         """Copy the levels of ``hierarchy`` (after a build or a new finest matrix) to the device."""
         torch = _torch()
-        self.levels = []
+        self.release()
         for lv in hierarchy.levels[:-1]:
             sm = lv.smoother
             self.levels.append({

@@ -133,3 +133,37 @@ def test_pardiso_keeps_its_symbolic_analysis_across_assemblies_of_one_pattern() 
         solver.factor(kept[-1])
     solver.release()
     assert phases.count(11) == 1, phases  # observed: [11, 22, -1, 11, 22, -1, 11, 22, -1]
+
+
+# --- the stencil assembler (fem.physics.stencil) ---------------------------------------------------------------
+@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("field", ["displacement", "pressure"])
+def test_stencil_assembly_equals_coo_assembly(name: str, field: str) -> None:
+    from fem.physics.stencil import StencilAssembler
+
+    grid = CASES[name][0]
+    dofs, n, free, mats = _setup(name, field)
+    asm = StencilAssembler(grid.shape, grid.dim if field == "displacement" else 1, free, mats)
+    rng = np.random.default_rng(12)
+    first = None
+    for _ in range(2):
+        c1, c2 = rng.random(dofs.shape[0]) + 1e-3, rng.random(dofs.shape[0]) * 1e-2
+        got = asm.assemble(c1, c2)
+        ref = assemble_coo(dofs, n, free, mats[0], c1) + assemble_coo(dofs, n, free, mats[1], c2)
+        assert got.shape == ref.shape == (asm.n_free,) * 2
+        np.testing.assert_allclose(got.toarray(), ref.toarray(), rtol=0, atol=1e-12 * abs(ref).max())
+        assert got.nnz == asm.nnz == ref.nnz and got.has_canonical_format
+        if first is None:
+            first = got
+        assert got.indices is first.indices and got.indptr is first.indptr  # one pattern, shared
+
+
+def test_the_assembler_is_chosen_by_the_size_of_its_map(monkeypatch: pytest.MonkeyPatch) -> None:
+    import fem.physics.stencil as stencil
+
+    grid = CASES["3d"][0]
+    dofs, n, free, mats = _setup("3d", "displacement")
+    assert isinstance(stencil.grid_assembler(grid.shape, 3, dofs, n, free, mats), PatternAssembler)
+    monkeypatch.setattr(stencil, "STENCIL_ABOVE_ENTRIES", dofs.shape[0] * dofs.shape[1] ** 2)
+    chosen = stencil.grid_assembler(grid.shape, 3, dofs, n, free, mats)  # two terms: above the threshold
+    assert isinstance(chosen, stencil.StencilAssembler)
