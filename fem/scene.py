@@ -10,6 +10,7 @@ ignored. See ``experiments/scenes/*.toml`` for annotated examples.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -168,6 +169,19 @@ def _solver_option(t: ConfigTable, name: str, default: str) -> SolverOption:
 # --- the reader -------------------------------------------------------------------
 
 
+def _memory_inputs(data: dict, h_min: float) -> tuple[str, float]:
+    """The elastic solver's name and the filter radius in element sizes, read ahead of validation for the memory
+    check (a malformed entry falls back to the defaults here and is reported where the table is read)."""
+    elasticity = data.get("elasticity") if isinstance(data.get("elasticity"), dict) else {}
+    option = elasticity.get("solver", "direct")
+    name = option if isinstance(option, str) else (option[0] if isinstance(option, list) and option else "direct")
+    flt = data.get("filter") if isinstance(data.get("filter"), dict) else {}
+    radius = flt.get("radius_mm")
+    usable = isinstance(radius, (int, float)) and not isinstance(radius, bool) and math.isfinite(radius) and radius > 0
+    cells = float(radius) / h_min if usable else 1.5
+    return str(name), cells
+
+
 def load_scene(path: str | Path) -> Scene:
     """Read and validate a scene file."""
     return scene_from_dict(read_toml(path, "scene file"))
@@ -190,7 +204,8 @@ def scene_from_dict(data: dict) -> Scene:
     g.finish()
     grid = Grid(tuple(shape), h)
     # before any node array is built (the selectors below need them): refuse what cannot fit in memory
-    grid.check_memory(darcy="darcy" in data, where="grid.shape")
+    solver, cells = _memory_inputs(data, min(h))
+    grid.check_memory(darcy="darcy" in data, where="grid.shape", solver=solver, filter_cells=cells)
 
     el = top.table("elasticity", required=True)
     formulation = el.get("formulation", str, "solid" if dim == 3 else "plane_stress",

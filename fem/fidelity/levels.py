@@ -65,16 +65,20 @@ converged at 204-230. Both coarse levels get 150: in the iterations the 2D
 section settles no faster than the 4 mm mesh (it has the paper mesh's in-plane
 resolution), it is only 5-10 times cheaper per iteration. Finer 3D meshes
 resolve finer members that take longer to settle: 200 at 2 mm (the
-optimiser's default), 300 at 1 mm, where one iteration took over 14 minutes here (14 GB resident).
+optimiser's default), 300 at 1 mm (16 s an iteration with the multigrid CG; the direct factor had not finished
+one in 14 minutes, with 14 GB resident).
 
 Memory
 ------
 Every scene is checked against the machine's memory before anything is built
-(:meth:`fem.mesh.grid.Grid.check_memory`). The estimate of the 1 mm level is about
-20 GB (11.5 GB of transient assembly triplets, a float64 Cholesky factor bounded
-at 14.6 GB, 3.2 GB for the Darcy problem; the run above measured 14 GB
-resident with a float32 factor): it loads on a 24 GB machine and is refused
-on smaller ones. The 2 mm level is estimated at 2.1 GB (1.57 GB measured).
+(:meth:`fem.mesh.grid.Grid.check_memory`), for the solver the scene names. The
+2 mm and 1 mm levels say ``'auto'``, which is the multigrid CG on these grids: the
+1 mm level is estimated at 4.8 GB (stencil assembly, the multigrid's levels, the
+Darcy problem, the filter; ``experiments/bench/level_1mm.json`` measured a 3.9 GB
+peak and 16 s per iteration), the 2 mm level at 2.3 GB (1.53 GB measured). With
+the direct solver the 1 mm level would be estimated at 20 GB (a float64 factor
+bounded at 14.6 GB; a float32 factor once measured 14 GB resident and over 14
+minutes per iteration).
 
 Pressure model
 --------------

@@ -36,6 +36,17 @@ FACTOR_FILL = {3: 25.0, 2: 7.0}
 #: The same for the scalar Darcy problem (one dof per node): measured 8.5 to 9.7 in 3D on 4 k to 70 k nodes.
 SCALAR_FACTOR_FILL = {3: 12.0, 2: 7.0}
 
+#: What the multigrid holds beside the fine matrix, in fine matrices: the Galerkin product's transient ``A P``
+#: (about one), a float32 copy of the values for the cycle (a third), the coarse levels (a sixth).
+MULTIGRID_MATRIX_COPIES = 1.5
+
+#: ``'auto'`` picks the multigrid from this many dofs on (:data:`fem.solve.AUTO_MG_DOFS`, repeated here because
+#: the grid sits below the solvers; a test holds the two equal).
+AUTO_MG_DOFS = 50_000
+
+#: The interpreter with numpy, scipy and torch loaded, before any array of the analysis (measured 0.15-0.3 GB).
+BASELINE_BYTES = 0.3e9
+
 
 @dataclass(frozen=True)
 class Grid:
@@ -157,21 +168,30 @@ class Grid:
             raise FemError(f"axis {name!r} is not an axis of a {self.dim}D grid; use one of {self.axes}")
         return self.axes.index(name)
 
-    def memory_estimate(self, darcy: bool = True) -> dict[str, float]:
+    def memory_estimate(self, darcy: bool = True, solver: str = "direct", filter_cells: float = 1.5
+                        ) -> dict[str, float]:
         """A rough upper estimate (bytes) of what an analysis on this grid holds at its peak.
 
         Counts what :class:`fem.analysis.Model` builds: the element connectivity and node
-        coordinates, the stiffness pattern (its nonzeros, about ``(3^dim) * dim`` per dof, and the
-        coefficient map of every element-matrix entry), the transient triplets while the pattern is
-        built (:data:`ASSEMBLY_BYTES_PER_TRIPLET`), the Darcy pattern and coupling matrix, and the
-        direct solver's Cholesky factor in float64 (the fill-in bound :data:`FACTOR_FILL`).
+        coordinates, the stiffness matrix (its nonzeros, about ``(3^dim) * dim`` per dof) and its
+        assembler (:func:`fem.physics.stencil.grid_assembler`: the coefficient map of every
+        element-matrix entry and its transient triplets, :data:`ASSEMBLY_BYTES_PER_TRIPLET`, or for a
+        large grid the stencil assembler's padded values), the Darcy problem, and the solver: the
+        direct solver's Cholesky factor in float64 (the fill-in bound :data:`FACTOR_FILL`), or for an
+        iterative solver (``'mg'``, ``'amg'``, or ``'auto'`` where it picks ``'mg'``) the multigrid's
+        levels (:data:`MULTIGRID_MATRIX_COPIES` times the fine matrix, and a coarsest factor of at most
+        20,000 dofs); the density filter's matrix and its transpose (the elements within
+        ``filter_cells`` element sizes of each other), and :data:`BASELINE_BYTES` for the interpreter and
+        its libraries.
 
         Returns
         -------
         dict
-            ``{'connectivity', 'pattern', 'assembly', 'factor', 'darcy', 'peak'}`` in bytes; ``peak``
-            is the stored arrays plus the larger of the assembly transient and the factor.
+            ``{'connectivity', 'pattern', 'assembly', 'factor', 'darcy', 'filter', 'peak'}`` in bytes; ``peak``
+            is the stored arrays plus the larger of the assembly transient and the solver's share.
         """
+        from fem.physics.stencil import STENCIL_ABOVE_ENTRIES
+
         d = self.dim
         nel, nn = float(math.prod(self.shape)), float(math.prod(n + 1 for n in self.shape))
         corners = 2.0 ** d
@@ -179,21 +199,37 @@ class Grid:
         ndof = d * nn
         connectivity = 8.0 * nel * (corners + nd) + 8.0 * nn * d * 2  # element nodes and dofs, coordinates
         triplets = nel * nd * nd
-        pattern = ndof * (3.0 ** d) * d * 12.0 + triplets * 12.0  # CSR pattern and the coefficient map
-        assembly = triplets * ASSEMBLY_BYTES_PER_TRIPLET
-        fill = ndof ** (4.0 / 3.0) if d == 3 else ndof * max(math.log2(max(ndof, 2.0)), 1.0)
-        factor = 8.0 * FACTOR_FILL[d] * fill
+        matrix = ndof * (3.0 ** d) * d * 12.0  # CSR values and column indices
+        stencil = triplets > STENCIL_ABOVE_ENTRIES
+        if stencil:  # the padded values (8 bytes) and the mask (1 byte) of every neighbour slot
+            pattern = matrix + nn * (3.0 ** d) * d * d * 1.0
+            assembly = nn * (3.0 ** d) * d * d * 8.0 + matrix
+        else:
+            pattern = matrix + triplets * 12.0  # and the coefficient map
+            assembly = triplets * ASSEMBLY_BYTES_PER_TRIPLET
+        iterative = solver in ("mg", "amg") or (solver == "auto" and ndof >= AUTO_MG_DOFS)
+        if iterative:
+            factor = MULTIGRID_MATRIX_COPIES * matrix + 8.0 * FACTOR_FILL[d] * 20_000.0 ** (4.0 / 3.0)
+        else:
+            fill = ndof ** (4.0 / 3.0) if d == 3 else ndof * max(math.log2(max(ndof, 2.0)), 1.0)
+            factor = 8.0 * FACTOR_FILL[d] * fill
         darcy_bytes = 0.0
         if darcy:
-            scalar_fill = nn ** (4.0 / 3.0) if d == 3 else nn * max(math.log2(max(nn, 2.0)), 1.0)
-            darcy_bytes = (2 * nel * corners * corners * 12.0 + nel * nd * corners * 24.0
-                           + 8.0 * SCALAR_FACTOR_FILL[d] * scalar_fill)
-        peak = connectivity + pattern + darcy_bytes + max(assembly, factor)
+            coupling = nn * d * (3.0 ** d) * 12.0 + nel * nd * corners * 24.0  # T, and its triplets while built
+            if iterative:
+                scalar = nn * (3.0 ** d) * 12.0 * (1.0 + MULTIGRID_MATRIX_COPIES)
+            else:
+                scalar_fill = nn ** (4.0 / 3.0) if d == 3 else nn * max(math.log2(max(nn, 2.0)), 1.0)
+                scalar = 2 * nel * corners * corners * 12.0 + 8.0 * SCALAR_FACTOR_FILL[d] * scalar_fill
+            darcy_bytes = coupling + scalar
+        neighbours = min((4.0 / 3.0 if d == 3 else 1.0) * math.pi * max(filter_cells, 1.0) ** d, nel)
+        filter_bytes = 2 * nel * neighbours * 12.0
+        peak = BASELINE_BYTES + connectivity + pattern + darcy_bytes + filter_bytes + max(assembly, factor)
         return {"connectivity": connectivity, "pattern": pattern, "assembly": assembly, "factor": factor,
-                "darcy": darcy_bytes, "peak": peak}
+                "darcy": darcy_bytes, "filter": filter_bytes, "peak": peak}
 
-    def check_memory(self, darcy: bool = True, available_bytes: float | None = None, where: str = "grid.shape"
-                     ) -> float:
+    def check_memory(self, darcy: bool = True, available_bytes: float | None = None, where: str = "grid.shape",
+                     solver: str = "direct", filter_cells: float = 1.5) -> float:
         """Refuse a grid whose analysis cannot fit in this machine's memory, before anything is allocated.
 
         Parameters
@@ -205,6 +241,10 @@ class Grid:
             by default.
         where : str
             The key named in the message.
+        solver : str
+            The elastic solver's name (``'direct'``, ``'mg'``, ``'amg'`` or ``'auto'``), see :meth:`memory_estimate`.
+        filter_cells : float
+            The density filter's radius in element sizes.
 
         Returns
         -------
@@ -216,7 +256,7 @@ class Grid:
         FemError
             When the estimate (:meth:`memory_estimate`) exceeds the memory, naming both in GB.
         """
-        estimate = self.memory_estimate(darcy)["peak"]
+        estimate = self.memory_estimate(darcy, solver, filter_cells)["peak"]
         if available_bytes is None:
             import psutil
 
@@ -224,7 +264,7 @@ class Grid:
         if estimate > available_bytes:
             raise FemError(
                 f"{where} = {list(self.shape)} ({self.n_elements:,} elements, {self.n_dofs:,} dofs) needs about "
-                f"{estimate / 1e9:,.1f} GB for one analysis (assembly and direct factor), but this machine has "
+                f"{estimate / 1e9:,.1f} GB for one analysis (assembly and the {solver} solver), but this machine has "
                 f"{available_bytes / 1e9:,.1f} GB of memory; use a coarser grid (fewer elements per axis)")
         return estimate
 

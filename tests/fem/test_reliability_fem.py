@@ -149,6 +149,26 @@ def test_every_shipped_scene_loads_and_its_estimate_fits_this_machine(path: Path
     assert 0 < scene.grid.memory_estimate(scene.darcy is not None)["peak"] < psutil.virtual_memory().total
 
 
+def test_the_1mm_level_with_its_multigrid_is_estimated_above_its_measured_peak() -> None:
+    """The 1 mm level's scene says solver 'auto' (the multigrid on 788,103 dofs): estimated 4.8 GB, an upper bound
+    of the 3.9 GB peak that experiments/bench/level_1mm.py measured (stencil assembly, torch engine)."""
+    from fem.fidelity.levels import level_scene_dict
+    from fem.mesh import grid as grid_module
+    from fem.mesh.grid import Grid
+    from fem.scene import _memory_inputs
+    from fem.solve import AUTO_MG_DOFS
+
+    assert grid_module.AUTO_MG_DOFS == AUTO_MG_DOFS
+    data = level_scene_dict("1mm", REPO / "experiments/scenes/gripper.toml")
+    solver, cells = _memory_inputs(data, 1.0)
+    assert solver == "auto" and cells == 3.0
+    grid = Grid(tuple(data["grid"]["shape"]), (1.0, 1.0, 1.0))
+    measured = json.loads((REPO / "experiments/bench/level_1mm.json").read_text())["peak_rss_MB"] * 2**20
+    estimate = grid.memory_estimate(True, solver, cells)["peak"]
+    assert measured < estimate < 1.5 * measured
+    assert grid.memory_estimate(True, "direct", cells)["peak"] > 3 * estimate  # the factor it does not build
+
+
 def test_the_1mm_fidelity_level_is_estimated_below_24_gb() -> None:
     """250,000 hexes, 788,103 dofs: about 20 GB (assembly 11.5, float64 factor bound 14.6, Darcy 3.2)."""
     import psutil
