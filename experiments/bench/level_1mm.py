@@ -16,7 +16,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import resource
 import statistics
 import sys
@@ -28,7 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from experiments.bench.machine import machine  # noqa: E402
+from experiments.bench.machine import emit, machine  # noqa: E402
 
 SCENE = ROOT / "experiments" / "scenes" / "gripper.toml"
 LATE_DESIGN = ROOT / "experiments" / "bench" / "designs" / "gripper_lin_d00_late.npz"
@@ -69,12 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         "costs": [h["cost"] for h in design.history], "last_solves": design.evaluation.solves,
         "command": " ".join(["python experiments/bench/level_1mm.py", *(sys.argv[1:] if argv is None else argv)]),
     }
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.json:
-        from fem.output.io import atomic_write_text
-
-        atomic_write_text(Path(args.json), text + "\n")
+    emit(result, args.json)
     return 0
 
 

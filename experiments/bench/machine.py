@@ -1,7 +1,8 @@
-"""What a benchmark records about the machine it ran on."""
+"""What a benchmark records about the machine it ran on, and how it hands its result over."""
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 from pathlib import Path
@@ -24,3 +25,13 @@ def machine() -> dict:
     except AttributeError:  # pragma: no cover - not Linux
         cores = os.cpu_count() or 1
     return {"cpu": cpu_model(), "cores": cores}
+
+
+def emit(result: dict, path: str | None) -> None:
+    """Print ``result`` as JSON, and write it to ``path`` (atomically) when one is given."""
+    text = json.dumps(result, indent=2)
+    print(text)
+    if path:
+        from fem.output.io import atomic_write_text
+
+        atomic_write_text(Path(path), text + "\n")

@@ -99,19 +99,32 @@ class ChebyshevSmoother:
 
     def apply(self, b: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
         """Smooth ``A x = b`` from ``x`` (zero when None) with ``degree`` Chebyshev steps."""
-        A, dinv = self.A, self.dinv
-        theta, delta = 0.5 * (self.hi + self.lo), 0.5 * (self.hi - self.lo)
-        sigma = theta / delta
-        rho = 1.0 / sigma
-        r = b.copy() if x is None else b - A @ x
-        x = np.zeros_like(b) if x is None else x.copy()
-        d = dinv * r / theta
-        for step in range(self.degree):
-            x += d
-            if step == self.degree - 1:
-                break
-            r -= A @ d
-            rho_next = 1.0 / (2.0 * sigma - rho)
-            d = rho_next * rho * d + (2.0 * rho_next / delta) * (dinv * r)
-            rho = rho_next
-        return x
+        return chebyshev(self.A, self.dinv, b, x, self.lo, self.hi, self.degree)
+
+
+def chebyshev(A, dinv, b, x, lo: float, hi: float, degree: int):
+    """``degree`` Jacobi-preconditioned Chebyshev steps on ``A x = b`` over ``[lo, hi]``, from ``x`` (None: zero).
+
+    Written with ``@``, ``*``, ``+``, ``-`` and in-place updates only, so the same steps serve NumPy arrays with
+    SciPy matrices and torch tensors with torch sparse matrices (:mod:`fem.solve.torch_cycle`); ``dinv`` broadcasts
+    against ``b``.
+    """
+    theta, delta = 0.5 * (hi + lo), 0.5 * (hi - lo)
+    sigma = theta / delta
+    rho = 1.0 / sigma
+    if x is None:
+        r = b + 0  # a copy, of b's kind
+        x = b * 0
+    else:
+        r = b - A @ x
+        x = x + 0
+    d = dinv * r / theta
+    for step in range(degree):
+        x += d
+        if step == degree - 1:
+            break
+        r -= A @ d
+        rho_next = 1.0 / (2.0 * sigma - rho)
+        d = rho_next * rho * d + (2.0 * rho_next / delta) * (dinv * r)
+        rho = rho_next
+    return x

@@ -29,6 +29,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from fem.errors import FemError
+from fem.solve.smoothers import chebyshev
 
 
 def _torch():
@@ -117,22 +118,7 @@ class TorchCycle:
         return torch.from_numpy(np.asarray(x).reshape(b.shape)).to(self.dtype).to(self.device)
 
     def _smooth(self, lv: dict, b, x=None):
-        A, dinv = lv["A"], lv["dinv"]
-        theta, delta = 0.5 * (lv["hi"] + lv["lo"]), 0.5 * (lv["hi"] - lv["lo"])
-        sigma = theta / delta
-        rho = 1.0 / sigma
-        r = b.clone() if x is None else b - A @ x
-        x = b.new_zeros(b.shape) if x is None else x.clone()
-        d = dinv * r / theta
-        for step in range(lv["degree"]):
-            x += d
-            if step == lv["degree"] - 1:
-                break
-            r -= A @ d
-            rho_next = 1.0 / (2.0 * sigma - rho)
-            d = rho_next * rho * d + (2.0 * rho_next / delta) * (dinv * r)
-            rho = rho_next
-        return x
+        return chebyshev(lv["A"], lv["dinv"], b, x, lv["lo"], lv["hi"], lv["degree"])
 
     def vcycle(self, b, depth: int = 0):
         """One V-cycle on a block ``b`` of shape ``(n, k)`` (the cycle's dtype)."""
