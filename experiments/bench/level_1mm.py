@@ -27,7 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from experiments.bench.machine import emit, machine  # noqa: E402
+from experiments.bench.machine import emit, machine, repo_relative  # noqa: E402
 
 SCENE = ROOT / "experiments" / "scenes" / "gripper.toml"
 LATE_DESIGN = ROOT / "experiments" / "bench" / "designs" / "gripper_lin_d00_late.npz"
@@ -38,6 +38,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--iterations", type=int, default=5, help="MMA iterations (default 5)")
     parser.add_argument("--json", help="also write the result to this file")
+    parser.add_argument("--base", default=str(SCENE), help="the base 3D scene of the level (default: the gripper)")
+    parser.add_argument("--level", default="1mm", help="the fidelity level (default 1mm)")
+    parser.add_argument("--start", default=str(LATE_DESIGN),
+                        help="design.npz of the base scene ('x', and its grid 'shape') to start from")
     args = parser.parse_args(argv)
     from fem.analysis import Model
     from fem.fidelity.levels import level
@@ -45,19 +49,19 @@ def main(argv: list[str] | None = None) -> int:
     from fem.optim.optimize import Settings, optimize
 
     t0 = time.perf_counter()
-    setup = level("1mm", SCENE)
+    setup = level(args.level, args.base)
     scene = setup.scene
     model = Model(scene)
     build = time.perf_counter() - t0
-    late = np.load(LATE_DESIGN)["x"]
-    x0 = resample_design(late, (25, 25, 50), scene.grid)
+    start = np.load(args.start)
+    x0 = resample_design(start["x"], tuple(int(n) for n in start["shape"]), scene.grid)
     settings = Settings(cost="lin", n=1.0, max_iter=args.iterations, move=0.1, change_tol=1e-9)
     design = optimize(scene, x0, settings, progress=True, model=model)
     per_iteration = [h["seconds"] for h in design.history]
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     result = {
         "benchmark": "the 1 mm gripper level optimised from a crisp design: seconds per iteration, peak memory",
-        "scene": str(SCENE.relative_to(ROOT)), "level": "1mm", "start": str(LATE_DESIGN.relative_to(ROOT)),
+        "scene": repo_relative(args.base), "level": args.level, "start": repo_relative(args.start),
         "n_elements": scene.grid.n_elements, "n_dofs": scene.grid.n_dofs, "machine": machine(),
         "iterations": len(per_iteration), "status": design.status, "reason": design.reason,
         "s_per_iteration": round(statistics.median(per_iteration), 2),

@@ -35,3 +35,11 @@ def emit(result: dict, path: str | None) -> None:
         from fem.output.io import atomic_write_text
 
         atomic_write_text(Path(path), text + "\n")
+
+
+def repo_relative(path: str | Path) -> str:
+    """``path`` relative to the repository when inside it, else its name (committed results name no machine's
+    paths)."""
+    root = Path(__file__).resolve().parents[2]
+    p = Path(path).resolve()
+    return str(p.relative_to(root)) if p.is_relative_to(root) else p.name

@@ -46,7 +46,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from experiments.bench.machine import emit, machine  # noqa: E402
+from experiments.bench.machine import emit, machine, repo_relative  # noqa: E402
 
 SCENE = ROOT / "experiments" / "scenes" / "gripper.toml"
 LATE_DESIGN = ROOT / "experiments" / "bench" / "designs" / "gripper_lin_d00_late.npz"
@@ -55,15 +55,15 @@ TARGETS = {"speedup_over_direct": 2.0, "crisp_speedup_over_direct": 1.0, "mg_med
            "final_cost_relative_difference": 0.01}
 
 
-def _run(mode: str, phase: str, iterations: int, queue) -> None:
+def _run(mode: str, phase: str, iterations: int, scene_path: str, late_design: str, queue) -> None:
     from fem.analysis import Model
     from fem.optim.optimize import Settings, optimize
     from fem.scene import load_scene
     from loop.cli import with_solver
 
-    scene = with_solver(load_scene(SCENE), "mg" if mode == "mg" else "direct")
+    scene = with_solver(load_scene(scene_path), "mg" if mode == "mg" else "direct")
     model = Model(scene, naive=(mode == "naive"))
-    x0 = scene.uniform_design() if phase == "uniform" else np.load(LATE_DESIGN)["x"]
+    x0 = scene.uniform_design() if phase == "uniform" else np.load(late_design)["x"]
     settings = Settings(cost="lin", n=1.0, max_iter=iterations, move=0.1, change_tol=1e-9)
     t0 = time.perf_counter()
     design = optimize(scene, x0, settings, progress=False, model=model)
@@ -87,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="iterations continued from the committed late design (10)")
     parser.add_argument("--modes", default="mg,direct", help="arms, comma-separated: mg, direct, naive")
     parser.add_argument("--json", help="also write the result to this file")
+    parser.add_argument("--scene", default=str(SCENE), help="scene file (default: the paper gripper)")
+    parser.add_argument("--late-design", default=str(LATE_DESIGN),
+                        help="design.npz ('x') of the scene that the crisp phase continues from")
     args = parser.parse_args(argv)
     modes = [m for m in args.modes.split(",") if m]
     unknown = sorted(set(modes) - set(MODES))
@@ -97,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     for phase, iterations in (("uniform", args.iterations), ("crisp", args.crisp_iterations)):
         for mode in modes:
             q = ctx.Queue()
-            p = ctx.Process(target=_run, args=(mode, phase, iterations, q))
+            p = ctx.Process(target=_run, args=(mode, phase, iterations, args.scene, args.late_design, q))
             p.start()
             runs.append(q.get())
             p.join()
@@ -125,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
             <= TARGETS["final_cost_relative_difference"]}
     result = {
         "benchmark": "seconds per optimisation iteration, paper gripper, three materials, lin: mg against direct",
-        "scene": str(SCENE.relative_to(ROOT)), "late_design": str(LATE_DESIGN.relative_to(ROOT)),
+        "scene": repo_relative(args.scene), "late_design": repo_relative(args.late_design),
         "machine": machine(), "targets": TARGETS, "summary": summary, "runs": runs,
         "command": " ".join(["python experiments/bench/optimize.py", *(sys.argv[1:] if argv is None else argv)]),
     }

@@ -148,8 +148,31 @@ def bench_lab(tmp: Path) -> tuple:
     return (run("bench/lab.py", "--scene", _tiny_scene(tmp), "--seed", "1"),)
 
 
+def _tiny_late_design(tmp: Path) -> Path:
+    """A crisp 0/1 design of the miniature gripper as the benchmarks' late design (``x`` and its grid ``shape``)."""
+    import numpy as np
+
+    path = tmp / "late.npz"
+    x = (np.random.default_rng(0).random((3, 240)) > 0.6).astype(float)
+    np.savez(path, x=x, shape=np.array([6, 4, 10]))
+    return path
+
+
 def bench_optimize(tmp: Path) -> tuple:
-    return (run("bench/optimize.py", "--scene", _tiny_scene(tmp), "--iterations", "2", "--naive-iterations", "1"),)
+    return (run("bench/optimize.py", "--scene", _tiny_scene(tmp), "--late-design", _tiny_late_design(tmp),
+                "--iterations", "2", "--crisp-iterations", "1", "--modes", "mg,direct,naive", "--json",
+                tmp / "out.json"), tmp / "out.json")
+
+
+def bench_late_design(tmp: Path) -> tuple:
+    return run("bench/late_design.py", "--scene", _tiny_scene(tmp), "--max-iter", "1", "--out", tmp / "run",
+               "--design-file", tmp / "late.npz"), tmp / "late.npz"
+
+
+def bench_level_1mm(tmp: Path) -> tuple:
+    """The 4 mm level of the miniature gripper (3 x 2 x 5 hexes) from a crisp design, one iteration."""
+    return run("bench/level_1mm.py", "--base", _tiny_scene(tmp), "--level", "4mm", "--start", _tiny_late_design(tmp),
+               "--iterations", "1"), tmp
 
 
 def bench_cantilever(tmp: Path) -> tuple:
@@ -206,6 +229,8 @@ SCRIPTS: dict[str, Callable[[Path], tuple]] = {
     "bench/mma_geometry.py": bench_mma_geometry,
     "bench/lab.py": bench_lab,
     "bench/optimize.py": bench_optimize,
+    "bench/late_design.py": bench_late_design,
+    "bench/level_1mm.py": bench_level_1mm,
     "bench/cantilever.py": bench_cantilever,
     "surrogate/ceilings.py": surrogate_ceilings,
 }
@@ -250,12 +275,37 @@ def test_bench_analysis(smoke):
 
 
 def test_bench_optimize(smoke):
-    (proc,) = smoke("bench/optimize.py")
+    proc, path = smoke("bench/optimize.py")
     out = printed_json(proc)
-    fast, naive = out["runs"]
-    assert (fast["mode"], fast["iterations"], naive["mode"], naive["iterations"]) == ("fast", 2, "naive", 1)
-    assert finite(fast["final_cost"], naive["final_cost"], *out["summary"].values())
-    assert fast["profile_top_self"] and 0 < fast["profile_total_s"]
+    assert json.loads(path.read_text()) == out
+    runs = {(r["mode"], r["phase"]): r for r in out["runs"]}
+    assert set(runs) == {(m, p) for m in ("mg", "direct", "naive") for p in ("uniform", "crisp")}
+    assert all(runs[(m, "uniform")]["iterations"] == 2 and runs[(m, "crisp")]["iterations"] == 1 for m in
+               ("mg", "direct", "naive"))
+    assert all(s["method"].startswith("mg:") for s in runs[("mg", "crisp")]["last_solves"])
+    assert all(s["method"].startswith("direct") for s in runs[("direct", "crisp")]["last_solves"])
+    summary = out["summary"]
+    assert finite(summary["speedup_over_direct"], summary["crisp_speedup_over_direct"],
+                  summary["mg_median_s_per_iteration"], *summary["final_cost_relative_difference"].values())
+    assert set(summary["targets_met"]) == set(out["targets"])
+    assert out["scene"] == "tiny.toml" and out["machine"]["cores"] >= 1
+
+
+def test_bench_late_design(smoke):
+    proc, path = smoke("bench/late_design.py")
+    ok(proc)
+    import numpy as np
+
+    data = np.load(path)
+    assert data["x"].shape == (3, 240) and tuple(data["shape"]) == (6, 4, 10) and int(data["iteration"]) == 1
+
+
+def test_bench_level_1mm(smoke):
+    proc, _ = smoke("bench/level_1mm.py")
+    out = printed_json(proc)
+    assert out["level"] == "4mm" and out["n_elements"] == 30 and out["iterations"] == 1
+    assert finite(out["s_per_iteration"], out["peak_rss_MB"], out["model_build_s"])
+    assert set(out["targets_met"]) == {"s_per_iteration", "peak_rss_MB"}
 
 
 def test_bench_lab(smoke):
