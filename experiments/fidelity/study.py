@@ -18,15 +18,16 @@ must have been run with the same settings), an interrupted one resumes its check
 Usage::
 
     python experiments/fidelity/study.py                      # 10 starts, levels 2d, 4mm, 2mm
-    python experiments/fidelity/study.py --levels 2d,4mm,2mm,1mm   # the 1 mm reference: days per design here
+    python experiments/fidelity/study.py --levels 2d,4mm,2mm,1mm --seeds 5 --max-iter 100 \
+        --runs runs/fidelity-1mm --out experiments/fidelity/with-1mm   # the 1 mm reference, every level capped
     python experiments/fidelity/study.py --report-only        # rebuild the report from the run folders
     python experiments/fidelity/study.py --designs 0-4 &      # two processes share the runs
     python experiments/fidelity/study.py --designs 5-9
     MKL_NUM_THREADS=1 python experiments/fidelity/study.py --seeds 2 --levels 2d,4mm --max-iter 5 \\
         --runs runs/fid-smoke/runs --out runs/fid-smoke/report   # a smoke test
 
-The default leaves out ``1mm``: on this 2-core machine one 2 mm iteration takes seconds
-and a 1 mm one (250,000 hexes, 0.8 M dofs) minutes, so a 300-iteration 1 mm run takes hours.
+The default leaves out ``1mm``: on this 2-core machine a 1 mm iteration (250,000 hexes, 0.8 M dofs, the
+multigrid CG) takes about 16 s with both cores, so a 300-iteration 1 mm run takes over an hour per design.
 """
 
 from __future__ import annotations
