@@ -19,7 +19,7 @@ iteration counts for every arm. Prints JSON (and writes ``--json`` when given) w
 * ``speedup_over_direct``: the direct arm's total time of both phases over the mg arm's;
 * ``crisp_speedup_over_direct``: the same for the crisp phase alone;
 * ``final_cost_relative_difference``: per phase, ``|cost_mg - cost_direct| / |cost_direct|`` after the last
-  iteration;
+  iteration, and ``final_design_max_abs_difference``: per phase, the largest difference of a design variable;
 * ``<mode>_peak_rss_MB`` and the machine (CPU model, cores).
 
 Targets (issue 20): speed-up >= 2 over both phases, crisp speed-up >= 1, mg median <= 2.5 s per iteration on
@@ -76,7 +76,7 @@ def _run(mode: str, phase: str, iterations: int, scene_path: str, late_design: s
         "per_iteration_s": [round(t, 3) for t in per_iteration],
         "peak_rss_MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "costs": [h["cost"] for h in design.history], "final_cost": design.cost_value,
-        "last_solves": design.evaluation.solves,
+        "last_solves": design.evaluation.solves, "x": design.x,
     })
 
 
@@ -106,6 +106,7 @@ def main(argv: list[str] | None = None) -> int:
             p.join()
             print(f"{mode} {phase}: {runs[-1]['iterations']} iterations, median "
                   f"{runs[-1]['median_s_per_iteration']:.2f} s", file=sys.stderr, flush=True)
+    designs = {(r["mode"], r["phase"]): r.pop("x") for r in runs}  # compared below, not written
     by = {(r["mode"], r["phase"]): r for r in runs}
     summary: dict = {}
     for mode in modes:
@@ -120,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
         summary["final_cost_relative_difference"] = {
             p: abs(by[("mg", p)]["final_cost"] - by[("direct", p)]["final_cost"]) / abs(by[("direct", p)]["final_cost"])
             for p in ("uniform", "crisp")}
+        summary["final_design_max_abs_difference"] = {
+            p: float(np.abs(designs[("mg", p)] - designs[("direct", p)]).max()) for p in ("uniform", "crisp")}
         summary["targets_met"] = {
             "speedup_over_direct": summary["speedup_over_direct"] >= TARGETS["speedup_over_direct"],
             "crisp_speedup_over_direct": summary["crisp_speedup_over_direct"] >= TARGETS["crisp_speedup_over_direct"],
