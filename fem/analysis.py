@@ -37,7 +37,7 @@ import numpy as np
 
 from fem.errors import FemError
 from fem.physics.assembly import assemble_coo
-from fem.physics.darcy import coupling_matrix, element_quadratic
+from fem.physics.darcy import ENERGY_LOSS_W_PER_MODEL_UNIT, coupling_matrix, element_quadratic
 from fem.physics.elements import ElementMatrices
 from fem.physics.filters import DensityFilter
 from fem.physics.stencil import grid_assembler
@@ -55,11 +55,11 @@ class Evaluation:
     Attributes
     ----------
     strain_energy_mJ : float
-        ``SE = u^T K u``.
+        ``SE = u^T K u``, the output spring's share included (see ``spring_energy_mJ``).
     output_displacement_mm : float
         ``D = l^T u`` (nan when the scene has no output edge).
     energy_loss : float
-        ``EL = p^T A p`` in the Darcy model's units (0 without Darcy).
+        ``EL = p^T A p`` in the Darcy model's units (0 without Darcy); :attr:`energy_loss_W` in watts.
     volume_fractions : array, shape (m,)
         ``mean(r_k)`` of the filtered variables.
     gradients : dict
@@ -75,6 +75,9 @@ class Evaluation:
         filtered variables and element moduli.
     seconds : float
         Wall time of the analysis.
+    spring_energy_mJ : float
+        The output spring's share of ``SE``: ``sum_n (k / n_out) (d . u_n)^2`` over the output nodes ``n``
+        (``k`` the spring constant, ``d`` the output direction); 0 without a spring.
     """
 
     strain_energy_mJ: float
@@ -90,14 +93,28 @@ class Evaluation:
     r: np.ndarray = field(repr=False)
     E: np.ndarray = field(repr=False)
     seconds: float = 0.0
+    spring_energy_mJ: float = 0.0
+
+    @property
+    def structural_strain_energy_mJ(self) -> float:
+        """``SE`` without the output spring's share: the strain energy of the structure alone."""
+        return self.strain_energy_mJ - self.spring_energy_mJ
+
+    @property
+    def energy_loss_W(self) -> float:
+        """``EL`` in watts (:data:`fem.physics.darcy.ENERGY_LOSS_W_PER_MODEL_UNIT`)."""
+        return self.energy_loss * ENERGY_LOSS_W_PER_MODEL_UNIT
 
     def summary(self) -> dict:
         """JSON-ready values with units in the names."""
         return {
             "strain_energy": self.strain_energy_mJ,
             "strain_energy_mJ": self.strain_energy_mJ,
+            "structural_strain_energy_mJ": self.structural_strain_energy_mJ,
+            "spring_energy_mJ": self.spring_energy_mJ,
             "output_displacement_mm": self.output_displacement_mm,
             "energy_loss": self.energy_loss,
+            "energy_loss_W": self.energy_loss_W,
             "volume_fractions": [float(v) for v in self.volume_fractions],
             "converged": self.converged,
             "reason": self.reason,
@@ -390,6 +407,10 @@ class Model:
             self._last_w = sol[:, 1].copy()
 
         se = float(u[free] @ (K @ u[free]))
+        spring_energy = 0.0
+        if self._spring is not None:
+            rows, cols, vals = self._spring
+            spring_energy = float(np.sum(vals * u[free][rows] * u[free][cols]))
         disp = float(self.l_out @ u) if self.scene.output is not None else float("nan")
         vol = r.mean(axis=1)
         grads: dict[str, np.ndarray] = {}
@@ -445,7 +466,7 @@ class Model:
         return Evaluation(
             strain_energy_mJ=se, output_displacement_mm=disp, energy_loss=energy_loss, volume_fractions=vol,
             gradients=grads, solves=[i.as_dict() for i in infos], converged=not bad, reason="; ".join(bad),
-            u=u, p=p, r=r, E=E, seconds=time.perf_counter() - t0,
+            u=u, p=p, r=r, E=E, seconds=time.perf_counter() - t0, spring_energy_mJ=spring_energy,
         )
 
     def _pressure(self, kc: np.ndarray, dc: np.ndarray):

@@ -49,9 +49,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         print(json.dumps(json_safe(out), indent=2, allow_nan=False))  # JSON has no NaN: a missing value is null
     else:
         print(f"scene {scene.name}: {scene.grid.n_elements} elements, {scene.grid.n_dofs} dofs")
-        print(f"  strain energy SE      {ev.strain_energy_mJ:.6e} mJ")
+        print(f"  strain energy SE      {ev.strain_energy_mJ:.6e} mJ (structure {ev.structural_strain_energy_mJ:.6e}, "
+              f"output spring {ev.spring_energy_mJ:.6e})")
         print(f"  output displacement D {ev.output_displacement_mm:.6e} mm")
-        print(f"  energy loss EL        {ev.energy_loss:.6e}")
+        print(f"  energy loss EL        {ev.energy_loss:.6e} ({ev.energy_loss_W:.6e} W)")
         print("  volume fractions      " + ", ".join(f"{v:.4f}" for v in ev.volume_fractions))
         for s in ev.solves:
             print(f"  solve {s['method']}: residual {s['relative_residual']:.1e}, "

@@ -32,6 +32,13 @@ import scipy.sparse as sp
 
 from fem.errors import FemError
 
+#: ``EL`` in watts per unit of the model's ``EL``. The model computes ``p^T A p`` with pressures in MPa and
+#: lengths in mm and the conductivity ``K_v`` as a number; the paper prints the same quantity in W, which is
+#: ``p^T A p`` with pressures in Pa, lengths in m and ``K_v`` read in m^2 / (Pa s) (a flow rate in m^3/s times a
+#: pressure in Pa). ``EL = int K |grad p|^2 dV``: the gradient in MPa/mm is 1e-9 of the gradient in Pa/m, its
+#: square 1e-18, and the volume in mm^3 is 1e9 of the volume in m^3, so the model's number is 1e-9 of the watts.
+ENERGY_LOSS_W_PER_MODEL_UNIT = 1e9
+
 
 @dataclass(frozen=True)
 class DarcyParameters:

@@ -226,3 +226,38 @@ def test_auto_precision_tries_the_float32_factor_again_after_retry_single_matric
     assert names == [True, False, False, True, True, False]
     with pytest.raises(FemError, match="retry_single must be a non-negative integer"):
         make_solver(("direct", {"retry_single": -1}))
+
+
+def test_the_output_spring_share_of_se_is_reported_apart() -> None:
+    d = copy.deepcopy(small_gripper(3, 1))
+    d["output"]["spring_N_per_mm"] = 0.01
+    model = Model(scene_from_dict(d))
+    ev = model.evaluate(model.scene.uniform_design(), gradients=())
+    nodes = model.scene.output.where.nodes(model.grid)
+    along = ev.u[3 * nodes]  # the output direction is x
+    assert ev.spring_energy_mJ == pytest.approx(0.01 / nodes.size * float(np.sum(along ** 2)), rel=1e-12)
+    assert 0 < ev.spring_energy_mJ < ev.strain_energy_mJ
+    assert ev.structural_strain_energy_mJ == pytest.approx(ev.strain_energy_mJ - ev.spring_energy_mJ, rel=1e-14)
+    summary = ev.summary()
+    assert summary["spring_energy_mJ"] == ev.spring_energy_mJ
+    assert summary["structural_strain_energy_mJ"] == ev.structural_strain_energy_mJ
+    without = Model(scene_from_dict(small_gripper(3, 1))).evaluate(model.scene.uniform_design(), gradients=())
+    assert without.spring_energy_mJ == 0.0 and without.structural_strain_energy_mJ == without.strain_energy_mJ
+
+
+def test_energy_loss_in_watts_is_the_value_of_the_same_problem_in_pascal_and_metre() -> None:
+    """The scene rewritten with pressures in Pa and lengths in m (the same numbers fed to the same model) gives
+    ``p^T A p`` in W; it equals ``energy_loss_W`` of the scene in MPa and mm."""
+    mm = small_gripper(3, 1)
+    si = copy.deepcopy(mm)
+    si["grid"]["element_size_mm"] = mm["grid"]["element_size_mm"] * 1e-3
+    si["filter"]["radius_mm"] = mm["filter"]["radius_mm"] * 1e-3
+    for cond in si["pressure"]:
+        cond["value_MPa"] = cond["value_MPa"] * 1e6
+    a, b = Model(scene_from_dict(mm)), Model(scene_from_dict(si))
+    x = np.random.default_rng(4).uniform(0.1, 1.0, size=(1, a.grid.n_elements))
+    watts = b.evaluate(x, gradients=()).energy_loss
+    ev = a.evaluate(x, gradients=())
+    assert ev.energy_loss_W == pytest.approx(watts, rel=1e-9)
+    assert ev.energy_loss_W == pytest.approx(1e9 * ev.energy_loss, rel=1e-14)
+    assert ev.summary()["energy_loss_W"] == ev.energy_loss_W
