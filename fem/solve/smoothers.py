@@ -24,10 +24,10 @@ part of the spectrum and leaves the lower part to the coarse grid. Because
 1e9 between solid and void leaves the smoother's interval where it is.
 
 :math:`\lambda_{hi}` is a power-iteration estimate of the largest eigenvalue of
-:math:`D^{-1}A` times a safety factor, never above the Gershgorin bound
-:math:`\max_i \sum_j |a_{ij}|/a_{ii}`. The iteration starts from the same
-seeded vector for every matrix, so the smoother is a function of the matrix
-alone (a resumed optimisation solves as the uninterrupted one did).
+:math:`D^{-1}A` (an estimate from below) times a safety factor. The iteration
+starts from the same seeded vector for every matrix, so the smoother is a
+function of the matrix alone (a resumed optimisation solves as the
+uninterrupted one did).
 """
 
 from __future__ import annotations
@@ -82,11 +82,8 @@ class ChebyshevSmoother:
         self.lo = self.hi / self.ratio
 
     def _largest_eigenvalue(self, A: sp.csr_matrix) -> float:
-        """Power-iteration estimate of ``lambda_max(D^-1 A)``, capped by its Gershgorin bound."""
-        n = A.shape[0]
-        abs_sums = np.asarray(abs(A).sum(axis=1)).ravel()
-        gershgorin = float(np.max(abs_sums * self.dinv))
-        x = np.random.default_rng(0).standard_normal(n).astype(self.dinv.dtype)
+        """Power-iteration estimate of ``lambda_max(D^-1 A)`` (from below: the safety factor covers the rest)."""
+        x = np.random.default_rng(0).standard_normal(A.shape[0]).astype(self.dinv.dtype)
         lam = 0.0
         for _ in range(self.power_steps):
             y = self.dinv * (self.A @ x)
@@ -95,7 +92,7 @@ class ChebyshevSmoother:
                 break
             lam = float(norm / np.linalg.norm(x))
             x = y / norm
-        return min(lam, gershgorin / self.safety) if lam > 0 else gershgorin / self.safety
+        return lam if lam > 0 else 1.0  # D^-1 A x = 0 only for a singular A, which the coarse factor refuses
 
     def apply(self, b: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
         """Smooth ``A x = b`` from ``x`` (zero when None) with ``degree`` Chebyshev steps."""
