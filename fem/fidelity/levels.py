@@ -74,7 +74,7 @@ Every scene is checked against the machine's memory before anything is built
 (:meth:`fem.mesh.grid.Grid.check_memory`), for the solver the scene names. The
 2 mm and 1 mm levels say ``'auto'``, which is the multigrid CG on these grids: the
 1 mm level is estimated at 4.8 GB (stencil assembly, the multigrid's levels, the
-Darcy problem, the filter; ``experiments/bench/level_1mm.json`` measured a 3.9 GB
+Darcy problem, the filter; ``experiments/bench/level_1mm.json`` measured a 3.6 GB
 peak and 16 s per iteration), the 2 mm level at 2.3 GB (1.53 GB measured). With
 the direct solver the 1 mm level would be estimated at 20 GB (a float64 factor
 bounded at 14.6 GB; a float32 factor once measured 14 GB resident and over 14

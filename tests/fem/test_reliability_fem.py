@@ -151,7 +151,7 @@ def test_every_shipped_scene_loads_and_its_estimate_fits_this_machine(path: Path
 
 def test_the_1mm_level_with_its_multigrid_is_estimated_above_its_measured_peak() -> None:
     """The 1 mm level's scene says solver 'auto' (the multigrid on 788,103 dofs): estimated 4.8 GB, an upper bound
-    of the 3.9 GB peak that experiments/bench/level_1mm.py measured (stencil assembly, torch engine)."""
+    of the 3.6 GB peak that experiments/bench/level_1mm.py measured (stencil assembly, torch engine)."""
     from fem.fidelity.levels import level_scene_dict
     from fem.mesh import grid as grid_module
     from fem.mesh.grid import Grid
