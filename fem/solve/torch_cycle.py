@@ -78,6 +78,7 @@ class TorchCycle:
         self.dtype = torch.float32 if single else torch.float64
         self.levels: list[dict] = []
         self.fine = None
+        self._transfers: dict[int, tuple] = {}  # id(P) -> (P, P and R on the device): they depend on the grid only
         self._coarse_numpy = None
         self._chol = None
 
@@ -91,9 +92,12 @@ class TorchCycle:
         self.release()
         for lv in hierarchy.levels[:-1]:
             sm = lv.smoother
+            if id(lv.P) not in self._transfers:
+                self._transfers[id(lv.P)] = (lv.P, _csr(lv.P, self.dtype, self.device), _csr(lv.R, self.dtype,
+                                                                                             self.device))
+            _, P, R = self._transfers[id(lv.P)]  # the SciPy P is held too, so that its id stays its own
             self.levels.append({
-                "A": _csr(lv.A, self.dtype, self.device), "P": _csr(lv.P, self.dtype, self.device),
-                "R": _csr(lv.R, self.dtype, self.device),
+                "A": _csr(lv.A, self.dtype, self.device), "P": P, "R": R,
                 "dinv": torch.from_numpy(np.asarray(sm.dinv, dtype=np.float64)).to(self.dtype).to(self.device)[:, None],
                 "hi": sm.hi, "lo": sm.lo, "degree": sm.degree,
             })
