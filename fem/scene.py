@@ -65,6 +65,9 @@ class NodalLoad:
     force_N: tuple[float, ...]
 
 
+COST_TERMS = ("mean", "sum")
+
+
 @dataclass(frozen=True)
 class OutputEdge:
     """Nodes whose mean displacement along ``direction`` is the output ``D``.
@@ -75,12 +78,21 @@ class OutputEdge:
     against (the standard output spring of compliant-mechanism design), shared
     equally by the output nodes along ``direction``: without it a patch of void
     at the output edge can "move" freely and fake a large displacement.
+    ``cost_term`` says what the cost functions take as the displacement term:
+    ``'mean'``, ``D`` itself, or ``'sum'``, the paper's ``L u`` with ``L`` the
+    binary vector of the output nodes, that is ``|L| D``
+    (:attr:`fem.physics.costs.CostFunction.output_scale`).
     """
 
     where: Selector
     direction: tuple[float, ...]
     closing_sign: float = 1.0
     spring_N_per_mm: float = 0.0
+    cost_term: str = "mean"
+
+    def cost_scale(self, grid: Grid) -> float:
+        """``|L|``, the number of output nodes, when the cost sums them (``cost_term = 'sum'``); else 1."""
+        return float(self.where.nodes(grid).size) if self.cost_term == "sum" else 1.0
 
 
 @dataclass(frozen=True)
@@ -313,8 +325,11 @@ def scene_from_dict(data: dict) -> Scene:
             raise FemError("output.direction must be a non-zero vector")
         closing = ot.get("closing_sign", float, 1.0, check=lambda v: v in (-1.0, 1.0), hint="use 1 or -1")
         spring = ot.get("spring_N_per_mm", float, 0.0, check=lambda v: v >= 0, hint="a stiffness >= 0")
+        cost_term = ot.get("cost_term", str, "mean", check=lambda v: v in COST_TERMS,
+                           hint="'mean' (the cost uses D, the output nodes' mean) or 'sum' (the paper's L u, "
+                                "their sum)")
         ot.finish()
-        output = OutputEdge(where, tuple(direction / np.linalg.norm(direction)), closing, spring)
+        output = OutputEdge(where, tuple(direction / np.linalg.norm(direction)), closing, spring, cost_term)
     top.finish()
 
     scene = Scene(

@@ -15,9 +15,9 @@
    (:mod:`fem.optim.nlopt_mma`), whose inner iterations (rejected trial points)
    are iterations here, one analysis each,
 
-until it converges (status ``converged``): the largest design change falls
-below ``change_tol`` (the own MMA; NLopt stops itself when every variable
-changes by less than ``1e-2 * change_tol`` or the cost by less than 1e-6,
+until it converges (status ``converged``): the mean design change of a step
+falls below ``change_tol`` (the own MMA; NLopt stops itself when every
+variable changes by less than ``change_tol`` or the cost by less than 1e-6,
 relative), or the cost has settled, every cost of the last ``cost_window``
 iterations within ``cost_tol`` (relative) of the last one, with the volume
 constraints met; or until a stopping rule fires:
@@ -29,8 +29,9 @@ constraints met; or until a stopping rule fires:
   and stands above the initial cost;
 * ``failed``: a value or gradient is not finite, or a linear solve missed
   its tolerance (the reason says which), or the result is no better than
-  its start (the paper's "failed to converge and returned the initial
-  topology").
+  its start (one half of the paper's "failed to converge and returned the
+  initial topology"; :func:`fem.output.run_folder.paper_terms` adds the
+  other, a topology that hardly changed).
 
 Both optimisers run through the same bookkeeping (:class:`_Run`): every
 analysis the optimiser asks for is checked for failure, and once it asks for
@@ -66,7 +67,7 @@ from fem.optim.interface import Optimizer
 from fem.optim.mma import MMA
 from fem.output.io import atomic_save_npz, read_npz
 from fem.output.progress import Progress
-from fem.physics.costs import COSTS, DEFAULT_PENALTY_WEIGHT, CostFunction
+from fem.physics.costs import COSTS, DEFAULT_PENALTY_WEIGHT, CostFunction, power_in_model_units
 from fem.scene import Scene
 
 OPTIMIZERS = ("mma", "nlopt_mma", "nlopt_ccsaq")
@@ -98,8 +99,10 @@ class Settings:
     cost : {'compliance', 'unpen', 'lin', 'exp'}
     n : float
         Strain-energy exponent of the cost (> 0, any real).
-    A, B, E_id : float or None
-        Penalty parameters; None resolves them automatically (:mod:`fem.physics.costs`).
+    A, B, E_id : float, str or None
+        Penalty parameters; None resolves them automatically (:mod:`fem.physics.costs`). ``B`` and ``E_id``
+        are energy-loss rates: a number is in the Darcy model's units (MPa mm^3/s = 1e-9 W), a string such as
+        ``'1 W'`` is in watts and is converted on construction (:func:`fem.physics.costs.power_in_model_units`).
     penalty_weight : float
         Weight of the automatic penalty against ``|phi_unpen|`` at the start (:mod:`fem.physics.costs`).
     optimizer : {'mma', 'nlopt_mma', 'nlopt_ccsaq'}
@@ -107,7 +110,10 @@ class Settings:
     move : float
         MMA move limit as a fraction of the variable range, in (0, 1].
     change_tol : float
-        Converged when ``max |x_{k+1} - x_k| < change_tol``.
+        Converged when the mean change of a variable in a step, ``mean |x_{k+1} - x_k|``, is below
+        ``change_tol`` (default 1e-4, 0.1 % of the default move limit). The largest change is no measure:
+        under a move limit of 0.1 a few variables keep moving the whole limit in every iteration of a run
+        (measured: 0.094-0.1 at every iteration of 300, docs/method.md), so a rule on it never fires.
     cost_tol, cost_window : float, int
         Converged when the last ``cost_window`` costs all lie within
         ``cost_tol * |cost|`` of the last one (and the volumes are met).
@@ -127,13 +133,13 @@ class Settings:
     cost: str = "lin"
     n: float = 1.0
     A: float | None = None
-    B: float | None = None
-    E_id: float | None = None
+    B: float | str | None = None
+    E_id: float | str | None = None
     penalty_weight: float = DEFAULT_PENALTY_WEIGHT
     optimizer: str = "mma"
     max_iter: int = 200
     move: float = 0.1
-    change_tol: float = 0.01
+    change_tol: float = 1e-4
     cost_tol: float = 1e-3
     cost_window: int = 10
     checkpoint_every: int = 10
@@ -145,6 +151,10 @@ class Settings:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        for name in ("B", "E_id"):  # a power in watts ('1 W') becomes the model's units here
+            value = getattr(self, name)
+            if isinstance(value, str):
+                object.__setattr__(self, name, power_in_model_units(f"optimize.{name}", value))
         if self.cost not in COSTS:
             raise FemError(f"optimize.cost must be one of {COSTS}, got {self.cost!r}")
         if not (isinstance(self.n, (int, float)) and np.isfinite(self.n) and self.n > 0):
@@ -175,7 +185,8 @@ class Settings:
         table = ConfigTable(data, where, FemError)
         fields = cls.__dataclass_fields__
         table.check(set(fields))
-        kinds = {"float": float, "float | None": (float, type(None)), "int": int, "str": str}  # None: from JSON
+        kinds = {"float": float, "float | None": (float, type(None)), "float | str | None": (float, str, type(None)),
+                 "int": int, "str": str}  # None: from JSON
         return cls(**{name: table.get(name, kinds[str(f.type)]) for name, f in fields.items() if name in table.data})
 
     def as_dict(self) -> dict:
@@ -203,9 +214,10 @@ class Design:
     cost_value, initial_cost : float
         Final and initial cost.
     history : list of dict
-        One row per iteration: the design it analysed (cost, SE, D, EL, volume fractions, largest
-        constraint), ``change``, the largest change from that design to the next one the optimiser
-        analysed (for MMA its step), and ``seconds``, the wall time of the iteration.
+        One row per iteration: the design it analysed (cost, SE, D, EL, ``SE_struct`` the strain energy
+        without the output spring's share, volume fractions, largest constraint), ``change`` and
+        ``mean_change``, the largest and the mean absolute change of a variable from that design to the next
+        one the optimiser analysed (for MMA its step), and ``seconds``, the wall time of the iteration.
     already_finished : bool
         True when ``out_dir`` held a finished run's checkpoint, so no iteration was done.
     """
@@ -254,8 +266,9 @@ class _Loop:
         self.m, self.nel = x0.shape
         self.limits = scene.limits
         closing = scene.output.closing_sign if scene.output is not None else 1.0
+        output_scale = scene.output.cost_scale(scene.grid) if scene.output is not None else 1.0
         self.cost = CostFunction(settings.cost, settings.n, settings.A, settings.B, settings.E_id, closing,
-                                 settings.penalty_weight)
+                                 settings.penalty_weight, output_scale)
         # raa0: the curvature floor relative to a cost scaled to O(1) (TOPress scales to 1000 with raa0 = 1e-5)
         self.mma = MMA(x0.size, self.m, 0.0, 1.0, move=settings.move, raa0=1e-8)
         self.x = x0.copy()
@@ -481,7 +494,7 @@ class _Run:
         from fem.optim.nlopt_mma import NloptCCSA  # NLopt is imported only when used
 
         return NloptCCSA(loop.x.size, loop.m, 0.0, 1.0, algorithm=s.optimizer.removeprefix("nlopt_"),
-                         xtol=1e-2 * s.change_tol, ftol_rel=1e-6, inner_maxeval=s.inner_maxeval,
+                         xtol=s.change_tol, ftol_rel=1e-6, inner_maxeval=s.inner_maxeval,
                          dual_ftol_rel=s.dual_ftol_rel)
 
     def iterate(self) -> tuple[np.ndarray, str, str, tuple[Evaluation, float] | None]:
@@ -538,10 +551,12 @@ class _Run:
         """The iteration of the design analysed last is done: history row, progress, stopping rules, checkpoint."""
         loop, s = self.loop, self.loop.settings
         x, ev, value, fval, t = self.previous
-        change = float(np.abs(x_next - x).max())
+        step = np.abs(x_next - x)
+        change = float(step.max())
         loop.history.append({
             "iteration": loop.iteration, "cost": value, "SE": ev.strain_energy_mJ, "D": ev.output_displacement_mm,
-            "EL": ev.energy_loss, "change": change,
+            "EL": ev.energy_loss, "change": change, "mean_change": float(step.mean()),
+            "SE_struct": ev.structural_strain_energy_mJ,
             **{f"vol{k + 1}": float(v) for k, v in enumerate(ev.volume_fractions)},
             "max_constraint": float(fval.max()), "seconds": time.perf_counter() - t,
         })
@@ -568,8 +583,9 @@ def _stopping_rule(history: list[dict], s: Settings, initial_cost: float, magnit
     ``change_rule=False`` leaves out the design-change rule (NLopt applies its own, on its steps).
     """
     last = history[-1]
-    if change_rule and last["change"] < s.change_tol and last["max_constraint"] <= 1e-3:
-        return "converged", f"design change {last['change']:.2e} below {s.change_tol:g}"
+    mean_change = last.get("mean_change", last["change"])  # rows of checkpoints older than the mean: the max
+    if change_rule and mean_change < s.change_tol and last["max_constraint"] <= 1e-3:
+        return "converged", f"mean design change {mean_change:.2e} below {s.change_tol:g}"
     costs = np.array([h["cost"] for h in history])
     if len(costs) >= s.cost_window and last["max_constraint"] <= 1e-3:
         window = costs[-s.cost_window:]

@@ -42,6 +42,7 @@ from fem.errors import FemError
 from fem.output.io import append_csv_row, atomic_save_npz, atomic_write_json, json_safe, read_npz, to_jsonable
 from fem.output.plots import plot_convergence, plot_design_slices
 from fem.output.vtk import write_grid_vti
+from fem.physics.costs import PAPER_D_OVER_SE, paper_cost
 from fem.physics.sealing import check_sealing
 
 
@@ -153,12 +154,50 @@ def write_run(out_dir: str | Path, model: Model, design, settings, x_init: np.nd
         "output_displacement_mm": None if scene.output is None else ev.output_displacement_mm,
         "closing_displacement_mm": None if scene.output is None else closing * ev.output_displacement_mm,
         "energy_loss": ev.energy_loss,
+        "energy_loss_W": ev.energy_loss_W,
+        "structural_strain_energy_mJ": ev.structural_strain_energy_mJ, "spring_energy_mJ": ev.spring_energy_mJ,
+        "paper": paper_terms(scene, design, x_init),
         "volume_fractions": {n: float(v) for n, v in zip(names, ev.volume_fractions, strict=True)},
         "threshold_volumes": volumes, "sealing": sealing, "iterations": design.iterations,
         "seconds": design.seconds, "seconds_per_iteration": design.seconds / max(design.iterations, 1),
         "seed": settings.seed, "versions": package_versions(),
     }
     atomic_write_json(out / "result.json", json_safe(result))  # a run that failed at once has a NaN cost
+    return out
+
+
+#: A run "returned the initial topology" (the paper's failure) when fewer than this share of its elements changed
+#: between solid and void (``x_1`` at the 0.5 threshold) from the start to the end, or when it is no better than
+#: its start (status ``failed``).
+RETURNED_INITIAL_BELOW = 0.05
+
+
+def paper_terms(scene, design, x_init: np.ndarray) -> dict:
+    """The design in the paper's terms: its cost (:func:`fem.physics.costs.paper_cost`), ``|D| / SE`` of the
+    structure alone, the share of elements whose topology (``x_1 > 0.5``) changed from the start, whether it
+    "returned the initial topology" in the paper's sense (:data:`RETURNED_INITIAL_BELOW`), and the first iterate
+    whose ``|D| / SE`` lies in the paper's range (Table 1) with its SE and D (None when none did)."""
+    ev = design.evaluation
+    start = np.asarray(x_init).reshape(design.x.shape[0], -1)[0] > 0.5
+    end = np.asarray(design.x).reshape(design.x.shape[0], -1)[0] > 0.5
+    change = float(np.mean(start != end))
+    out: dict[str, Any] = {"cost": None, "D_over_SE_mm_per_mJ": None, "topology_change": change,
+                           "returned_initial_topology": bool(change < RETURNED_INITIAL_BELOW
+                                                             or design.status == "failed"),
+                           "first_in_paper_range": None}
+    if scene.output is None:
+        return out
+    closing = scene.output.closing_sign * ev.output_displacement_mm
+    se = ev.structural_strain_energy_mJ
+    out["cost"] = paper_cost(design.cost.kind, design.cost.n, closing, se, ev.energy_loss_W)
+    out["D_over_SE_mm_per_mJ"] = abs(ev.output_displacement_mm) / se if se > 0 else None
+    lo, hi = PAPER_D_OVER_SE
+    for row in design.history:
+        se_row = row.get("SE_struct")
+        if se_row and se_row > 0 and lo <= abs(row["D"]) / se_row <= hi:
+            out["first_in_paper_range"] = {"iteration": row["iteration"], "SE_mJ": se_row, "D_mm": row["D"],
+                                           "D_over_SE_mm_per_mJ": abs(row["D"]) / se_row}
+            break
     return out
 
 

@@ -58,16 +58,36 @@ choose otherwise.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from fem.analysis import Evaluation
 from fem.errors import FemError
+from fem.physics.darcy import ENERGY_LOSS_W_PER_MODEL_UNIT
 
 COSTS = ("compliance", "unpen", "lin", "exp")
 _EXP_SPAN = 4.0
 DEFAULT_PENALTY_WEIGHT = 1000.0
+
+
+_WATTS = re.compile(r"\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*W\s*")
+
+
+def power_in_model_units(name: str, text: str) -> float:
+    """A power written in watts (``'1 W'``, ``'0.5W'``, ``'2e-3 W'``) in the Darcy model's units.
+
+    ``EL`` and the penalty parameters ``B`` and ``E_id`` are energy-loss rates. The model computes them with
+    pressures in MPa and lengths in mm, which makes its number ``1 / ENERGY_LOSS_W_PER_MODEL_UNIT`` (1e-9) of the
+    watts the paper prints (the derivation is at :data:`fem.physics.darcy.ENERGY_LOSS_W_PER_MODEL_UNIT`), so
+    ``B = '1 W'`` is ``B = 1e-9`` in model units.
+    """
+    match = _WATTS.fullmatch(text)
+    if match is None:
+        raise FemError(f"{name} = {text!r}: give a number in the Darcy model's units, a power in watts such as "
+                       f"'1 W', or leave it out for the automatic value")
+    return float(match.group(1)) / ENERGY_LOSS_W_PER_MODEL_UNIT
 
 
 @dataclass(frozen=True)
@@ -83,6 +103,10 @@ class CostFunction:
         Penalty parameters; None means "resolve automatically" (see the module docstring).
     closing_sign : float
         ``delta = closing_sign * D``.
+    output_scale : float
+        ``|L|``, the factor between the cost's displacement term and ``D``: 1 when the cost uses ``D`` itself
+        (the mean over the output nodes), the number of output nodes when it uses the paper's ``L u``, the sum
+        over them (scene ``[output] cost_term = 'sum'``); then ``phi_unpen = -|L| delta / SE^{1/n}``.
     penalty_weight : float
         ``w`` of the automatic ``B`` (linear) or ``A`` (exponential): the penalty's weight
         against ``|phi_unpen|`` at the initial design (module docstring).
@@ -95,6 +119,7 @@ class CostFunction:
     E_id: float | None = None
     closing_sign: float = 1.0
     penalty_weight: float = DEFAULT_PENALTY_WEIGHT
+    output_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.kind not in COSTS:
@@ -114,6 +139,8 @@ class CostFunction:
         if isinstance(weight, bool) or not (isinstance(weight, (int, float)) and math.isfinite(weight) and weight > 0):
             raise FemError(f"cost penalty_weight must be a positive number (default {DEFAULT_PENALTY_WEIGHT:g}), "
                            f"got {weight!r}")
+        if not (math.isfinite(self.output_scale) and self.output_scale > 0):
+            raise FemError(f"cost output_scale must be a positive number (|L|), got {self.output_scale!r}")
 
     @property
     def needs_output(self) -> bool:
@@ -131,7 +158,7 @@ class CostFunction:
         return base + (("energy_loss",) if self.needs_energy_loss else ())
 
     def unpenalised(self, ev: Evaluation) -> float:
-        delta = self.closing_sign * ev.output_displacement_mm
+        delta = self.output_scale * self.closing_sign * ev.output_displacement_mm
         return -delta / ev.strain_energy_mJ ** (1.0 / self.n)
 
     def resolve(self, initial: Evaluation, sealed_loss: float | None,
@@ -172,8 +199,8 @@ class CostFunction:
             return se, g["strain_energy"]
         if not se > 0:
             raise FemError("cost: the strain energy is not positive, so SE^(1/n) is undefined (no load?)")
-        delta = self.closing_sign * ev.output_displacement_mm
-        d_delta = self.closing_sign * g["output_displacement"]
+        delta = self.output_scale * self.closing_sign * ev.output_displacement_mm
+        d_delta = self.output_scale * self.closing_sign * g["output_displacement"]
         s = se ** (1.0 / self.n)
         value = -delta / s
         grad = -d_delta / s + delta / (self.n * se * s) * g["strain_energy"]
@@ -206,4 +233,36 @@ class CostFunction:
 
     def parameters(self) -> dict:
         return {"kind": self.kind, "n": self.n, "A": self.A, "B": self.B, "E_id": self.E_id,
-                "closing_sign": self.closing_sign, "penalty_weight": self.penalty_weight}
+                "closing_sign": self.closing_sign, "penalty_weight": self.penalty_weight,
+                "output_scale": self.output_scale}
+
+
+#: The paper's cost as its Table 1 prints it (docs/method.md, "the paper reading"): a least-squares fit of the 14
+#: printed rows gives ``phi = -4.97 |D| / SE + 1.00 EL[W] - 0.54`` (rms 0.10), so ``L u = 5 D`` (``L`` sums five
+#: output nodes, ``D`` is their mean), ``B = 1 W`` and ``E_id`` about 0 W.
+PAPER_OUTPUT_NODES = 5
+PAPER_B_W = 1.0
+PAPER_E_ID_W = 0.0
+#: ``|D| / SE`` of the paper's 14 linear designs, mm/mJ (Table 1: 12.1 to 23.6)
+PAPER_D_OVER_SE = (12.08, 23.56)
+
+
+def paper_cost(kind: str, n: float, closing_mm: float, structural_se_mJ: float, energy_loss_W: float) -> float | None:
+    """The paper's cost of a design, as its Table 1 defines it, whatever the scene's own cost.
+
+    .. math::
+
+        \\phi_{unpen} = -5\\, \\delta / SE^{1/n},\\qquad
+        \\phi_{lin} = \\phi_{unpen} + (EL - E_{id}) / B
+
+    with ``delta`` the closing displacement (mm, positive closes), ``SE = u^T K u`` of the structure alone (mJ,
+    no output spring), ``EL`` in W, ``B = 1 W`` and ``E_id = 0 W`` (:data:`PAPER_OUTPUT_NODES`, :data:`PAPER_B_W`).
+    None for ``'exp'`` (the paper gives neither its ``A`` nor its ``B``) and ``'compliance'``, or when
+    ``SE`` is not positive.
+    """
+    if kind not in ("unpen", "lin") or not structural_se_mJ > 0:
+        return None
+    value = -PAPER_OUTPUT_NODES * closing_mm / structural_se_mJ ** (1.0 / n)
+    if kind == "lin":
+        value += (energy_loss_W - PAPER_E_ID_W) / PAPER_B_W
+    return float(value)

@@ -2,11 +2,16 @@
 
 Per set (``out/<level>/<set>/``):
 
-* ``table.csv`` / ``table.md``: one row per finished design: design number,
-  CPPN layers, status, cost, SE (mJ), D (mm, negative closes), EL (the Darcy
-  model's units), sealed, volume fraction per material after the 0.5
-  threshold, iterations, seconds (and the reason, CSV only);
-* ``summary.json``: counts by status, sealed designs, ranges of SE, D and EL
+* ``table.csv`` / ``table.md``: one row per finished design, in the form of
+  the paper's Table 1: design number, CPPN layers, status, whether it
+  returned the initial topology (the paper's failure), the optimiser's cost
+  and the paper's (:func:`fem.physics.costs.paper_cost`), SE of the structure
+  and the output spring's share (mJ), D (mm, negative closes), D / SE, EL (W;
+  the CSV also in the Darcy model's units), sealed, volume fraction per
+  material after the 0.5 threshold, iterations, seconds (the CSV adds the
+  first iterate in the paper's D / SE range and the reason);
+* ``summary.json``: counts by status, sealed designs, designs that returned
+  the initial topology, ranges of SE, D, EL, the costs and D / SE
   over the succeeded designs (status converged, max_iter or stalled),
   seconds per design, the diversity (:mod:`loop.design.diversity`) of all finished
   and of the succeeded designs, and the (SE, D) points of the Pareto plot;
@@ -28,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from fem.output.io import atomic_write_json, atomic_write_text
+from fem.physics.darcy import ENERGY_LOSS_W_PER_MODEL_UNIT
 from loop.baseline.config import SetConfig, set_scene
 from loop.baseline.plots import SUCCESS, plot_overview, plot_pareto, plot_sheet
 from loop.design.diversity import set_diversity
@@ -52,17 +58,32 @@ def design_row(cfg: SetConfig, d: int, names: list[str]) -> dict[str, Any] | Non
         err = _json(ddir / "error.json")
         if err is None:
             return None
-        return {**row, "status": "error", "cost": None, "SE_mJ": None, "D_mm": None, "closing_mm": None,
-                "EL": None, "sealed": None, **{f"vol_{n}": None for n in names}, "iterations": None,
-                "seconds": None, "wall_s": err.get("seconds"), "reason": err.get("error", "")}
+        return {**row, "status": "error", **dict.fromkeys(PAPER_COLUMNS), "cost": None, "SE_mJ": None,
+                "D_mm": None, "closing_mm": None, "EL": None, "sealed": None, **{f"vol_{n}": None for n in names},
+                "iterations": None, "seconds": None, "wall_s": err.get("seconds"), "reason": err.get("error", "")}
     sealing = res.get("sealing", {})
     vols = res.get("threshold_volumes", {})
-    return {**row, "status": res["status"], "cost": res["cost"], "SE_mJ": res["strain_energy_mJ"],
+    paper = res.get("paper") or {}  # runs written before the paper's terms were recorded lack them
+    first = paper.get("first_in_paper_range") or {}
+    return {**row, "status": res["status"], "returned_initial": paper.get("returned_initial_topology"),
+            "topology_change": paper.get("topology_change"), "cost": res["cost"], "paper_cost": paper.get("cost"),
+            "SE_mJ": res["strain_energy_mJ"], "SE_struct_mJ": res.get("structural_strain_energy_mJ"),
+            "spring_mJ": res.get("spring_energy_mJ"),
             "D_mm": res.get("output_displacement_mm"), "closing_mm": res.get("closing_displacement_mm"),
-            "EL": res["energy_loss"], "sealed": sealing.get("sealed") if sealing.get("checked") else None,
+            "D_over_SE": paper.get("D_over_SE_mm_per_mJ"),
+            "EL": res["energy_loss"],
+            "EL_W": res.get("energy_loss_W", res["energy_loss"] * ENERGY_LOSS_W_PER_MODEL_UNIT),
+            "first_paper_iteration": first.get("iteration"), "first_paper_SE_mJ": first.get("SE_mJ"),
+            "first_paper_D_mm": first.get("D_mm"),
+            "sealed": sealing.get("sealed") if sealing.get("checked") else None,
             **{f"vol_{n}": vols.get(n, {}).get("fraction") for n in names},
             "iterations": res["iterations"], "seconds": res["seconds"], "wall_s": origin.get("wall_seconds"),
             "reason": res.get("reason", "")}
+
+
+#: the columns of a row in the paper's terms (:func:`fem.output.run_folder.paper_terms`)
+PAPER_COLUMNS = ("returned_initial", "topology_change", "paper_cost", "SE_struct_mJ", "spring_mJ", "D_over_SE",
+                 "EL_W", "first_paper_iteration", "first_paper_SE_mJ", "first_paper_D_mm")
 
 
 def collect_rows(cfg: SetConfig, names: list[str]) -> list[dict[str, Any]]:
@@ -121,24 +142,27 @@ def _summary(cfg: SetConfig, rows: list[dict], diversity: dict) -> dict[str, Any
         "set": cfg.name, "label": cfg.label, "level": cfg.level, "init": cfg.init, "designs": cfg.designs,
         "finished": len(rows), "counts": counts, "succeeded": len(ok),
         "sealed_succeeded": sum(1 for r in ok if r["sealed"]), "sealed_all": sum(1 for r in rows if r["sealed"]),
-        "ranges_succeeded": {k: _range(ok, k) for k in ("SE_mJ", "D_mm", "EL", "cost")},
+        "returned_initial_topology": sum(1 for r in rows if r.get("returned_initial")),
+        "returned_initial_known": sum(1 for r in rows if r.get("returned_initial") is not None),
+        "ranges_succeeded": {k: _range(ok, k) for k in ("SE_mJ", "SE_struct_mJ", "D_mm", "EL", "EL_W", "cost",
+                                                         "paper_cost", "D_over_SE")},
         "seconds_per_design": {"mean": statistics.fmean(secs) if secs else None,
                                "median": statistics.median(secs) if secs else None, "total": sum(secs)},
         "seconds_per_iteration": (sum(secs) / sum(its)) if secs and its else None,
         "wall_seconds_per_design": statistics.fmean(walls) if walls else None,
         "diversity": diversity,
-        "points": [{k: r[k] for k in ("design", "status", "SE_mJ", "D_mm", "closing_mm", "EL")} for r in rows
-                   if r["status"] != "error"],
+        "points": [{k: r.get(k) for k in ("design", "status", "SE_mJ", "SE_struct_mJ", "D_mm", "closing_mm", "EL",
+                                          "EL_W", "returned_initial")} for r in rows if r["status"] != "error"],
         "config": cfg.as_dict(),
     }
 
 
 def _markdown(cfg: SetConfig, rows: list[dict], names: list[str], summary: dict) -> str:
     s = cfg.settings
-    head = ["design", "layers", "status", "cost", "SE (mJ)", "D (mm)", "EL", "sealed", *[f"V {n}" for n in names],
-            "iter", "s", "wall s"]
-    keys = ["design", "layers", "status", "cost", "SE_mJ", "D_mm", "EL", "sealed", *[f"vol_{n}" for n in names],
-            "iterations", "seconds", "wall_s"]
+    head = ["design", "layers", "status", "returned initial", "cost", "paper cost", "SE (mJ)", "D (mm)", "EL (W)",
+            "D/SE (mm/mJ)", "spring (mJ)", "sealed", *[f"V {n}" for n in names], "iter", "s", "wall s"]
+    keys = ["design", "layers", "status", "returned_initial", "cost", "paper_cost", "SE_struct_mJ", "D_mm", "EL_W",
+            "D_over_SE", "spring_mJ", "sealed", *[f"vol_{n}" for n in names], "iterations", "seconds", "wall_s"]
     lines = [f"# {cfg.name}: {cfg.label} (level {cfg.level})", "",
              f"Scene `{cfg.scene_path.name}`; cost `{s.cost}`, n = {s.n:g}, optimiser {s.optimizer}, "
              f"max_iter {s.max_iter}, move {s.move:g}; seed {cfg.seed}, start `{cfg.init}`, "
@@ -149,7 +173,9 @@ def _markdown(cfg: SetConfig, rows: list[dict], names: list[str], summary: dict)
     counts = ", ".join(f"{k} {v}" for k, v in sorted(summary["counts"].items()))
     sec = summary["seconds_per_design"]
     lines += ["", f"Finished {summary['finished']} of {cfg.designs}; succeeded {summary['succeeded']} ({counts}); "
-              f"sealed {summary['sealed_succeeded']} of the succeeded.",
+              f"sealed {summary['sealed_succeeded']} of the succeeded; returned the initial topology (the paper's "
+              f"failure) {summary['returned_initial_topology']} of the {summary['returned_initial_known']} that "
+              "record it.",
               f"Optimiser seconds per design: mean {_fmt(sec['mean'])}, median {_fmt(sec['median'])}; per "
               f"iteration {_fmt(summary['seconds_per_iteration'])}; wall seconds per design (with set-up, files "
               f"and pictures, in a worker) {_fmt(summary['wall_seconds_per_design'])}.", ""]
@@ -157,8 +183,13 @@ def _markdown(cfg: SetConfig, rows: list[dict], names: list[str], summary: dict)
         dv = summary["diversity"][which]
         lines.append(f"Diversity of {words} (n = {dv['n_designs']}, mean pairwise): Hamming "
                      f"{_fmt(dv['hamming'])}, Jaccard {_fmt(dv['jaccard'])}, r1 RMS {_fmt(dv['r1_rms'])}.")
-    lines += ["", "SE in mJ; D is the output edge's mean x displacement in mm (negative closes); EL in the Darcy "
-              "model's units; V is the volume fraction after the 0.5 threshold.", ""]
+    lines += ["", "In the form of the paper's Table 1. SE is the structure's strain energy u^T K u in mJ, without the "
+              "output spring's share (spring, mJ); D is the output nodes' mean x displacement in mm (negative "
+              "closes); EL in W; the paper cost is the paper's phi of the set's kind with L u = 5 D, B = 1 W, "
+              "E_id = 0 (none for the exponential penalty, whose A and B the paper does not give); cost is the "
+              "optimiser's own. Returned initial: fewer than 5 % of the elements changed between solid and void "
+              "(x_1 at 0.5) from the start, or no better than the start. V is the volume fraction after the 0.5 "
+              "threshold.", ""]
     return "\n".join(lines)
 
 
@@ -172,7 +203,7 @@ def write_reports(cfg: SetConfig) -> tuple[list[dict], dict, dict[str, Path]]:
             plot_overview(ddir, ddir / "overview.png")
     diversity = _diversity(cfg, rows)
     summary = _summary(cfg, rows, diversity)
-    columns = ["design", "layers", "status", "cost", "SE_mJ", "D_mm", "EL", "sealed",
+    columns = ["design", "layers", "status", "cost", "SE_mJ", "D_mm", "EL", "sealed", *PAPER_COLUMNS,
                *[f"vol_{n}" for n in names], "iterations", "seconds", "wall_s", "reason"]
     files = {"table.csv": atomic_write_text(cfg.set_dir / "table.csv", _csv(rows, columns)),
              "table.md": atomic_write_text(cfg.set_dir / "table.md", _markdown(cfg, rows, names, summary)),

@@ -246,6 +246,31 @@ def test_stopping_rules_on_synthetic_histories() -> None:
     assert _stopping_rule(infeasible, s, initial_cost=1.0, magnitude=1.0) is None  # small steps, volume violated: go on
 
 
+def test_design_change_rule_reads_the_mean_change_not_the_largest() -> None:
+    """Under a move limit of 0.1 a few variables keep moving the whole limit (the largest change stays 0.1) while
+    the design as a whole has stopped: the rule must fire on the mean change."""
+    from fem.optim.optimize import _stopping_rule
+
+    s = Settings(stall_window=100)
+    pinned = [{"cost": 1.0 - 0.1 * k, "change": 0.1, "mean_change": 5e-5, "max_constraint": 0.0} for k in range(3)]
+    stop = _stopping_rule(pinned, s, initial_cost=1.0, magnitude=1.0)
+    assert stop is not None and stop[0] == "converged" and "mean design change 5.00e-05" in stop[1]
+    moving = [{**row, "mean_change": 5e-3} for row in pinned]
+    assert _stopping_rule(moving, s, initial_cost=1.0, magnitude=1.0) is None
+
+
+def test_a_run_whose_design_stops_changing_at_move_0_1_ends_converged() -> None:
+    """The cantilever at the default move limit 0.1, the settled-cost and stall rules out of reach: the design-change
+    rule ends it, at a step whose largest change still exceeds the tolerance tenfold."""
+    scene = scene_from_dict(cantilever_2d(40, 20))
+    d = optimize(scene, scene.uniform_design(), Settings(cost="compliance", move=0.1, max_iter=300, cost_tol=1e-15,
+                                                         stall_window=1000), progress=False)
+    assert d.status == "converged" and d.reason.startswith("mean design change"), d.reason
+    assert d.iterations < 300
+    last = d.history[-1]
+    assert last["mean_change"] < Settings().change_tol < 0.1 * last["change"]
+
+
 def _failing_amg(model: Model):
     return make_solver(("amg", {"maxiter": 1, "tol": 1e-14, "max_coarse": 10}), model._modes, "elasticity.solver")
 
@@ -498,7 +523,8 @@ def test_every_optimizer_prints_one_line_and_records_one_row_per_iteration(optim
     assert all(line.startswith("iter ") and " change=" in line for line in lines[:-1])
     assert lines[-1].startswith("final after 6 iterations cost=")
     assert [h["iteration"] for h in d.history] == list(range(6))
-    assert list(d.history[0]) == ["iteration", "cost", "SE", "D", "EL", "change", "vol1", "max_constraint", "seconds"]
+    assert list(d.history[0]) == ["iteration", "cost", "SE", "D", "EL", "change", "mean_change", "SE_struct", "vol1",
+                                  "max_constraint", "seconds"]
     assert all(np.isfinite(h["change"]) and h["change"] > 0 for h in d.history)  # the step from each design
 
 
