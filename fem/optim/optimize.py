@@ -592,7 +592,7 @@ def _stopping_rule(history: list[dict], s: Settings, initial_cost: float, magnit
         spread = np.abs(window - window[-1]).max()
         if spread <= s.cost_tol * abs(window[-1]):
             return "converged", (f"the cost settled: the last {s.cost_window} costs lie within "
-                                 f"{spread / abs(window[-1]):.1e} of the last (design change {last['change']:.2e})")
+                                 f"{spread / abs(window[-1]):.1e} of the last (mean design change {mean_change:.2e})")
     if len(costs) > s.diverge_window:
         tail = costs[-(s.diverge_window + 1):]
         if np.all(np.diff(tail) > 0) and tail[-1] > initial_cost:
