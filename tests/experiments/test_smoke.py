@@ -180,6 +180,25 @@ def bench_cantilever(tmp: Path) -> tuple:
     return (run("bench/cantilever.py", "--max-iter", "1"),)
 
 
+def paper_stopping(tmp: Path) -> tuple:
+    """The stopping-rule measurement on the tiny set: one design, four iterations with every rule off."""
+    config = write_set_config(tmp / "set", name="lin", designs=1, max_iter=1)
+    return run("paper/stopping/measure.py", "--config", config, "--level", "tiny", "--designs", "0",
+               "--iterations", "4", "--out", tmp / "out"), tmp / "out"
+
+
+def test_paper_stopping(smoke) -> None:
+    proc, out = smoke("paper/stopping/measure.py")
+    result = printed_json(proc)
+    assert set(result["rules"]) >= {"max |dx| < 0.01 (former)", "mean |dx| < 1e-3", "cost settled"}
+    assert all(len(rule["designs"]) == 1 for rule in result["rules"].values())
+    history = json.loads((out / "histories" / "lin_tiny_d00.json").read_text())
+    assert history["iterations"] == 4 and len(history["history"]) == 4  # no rule ended it early
+    assert (out / "histories" / "lin_tiny_d00_materials.npz").is_file()
+    assert (out / "stopping.png").read_bytes().startswith(PNG)
+    assert result["machine"]["cpu"]
+
+
 def surrogate_ceilings(tmp: Path) -> tuple:
     from surrogate.archive import read_designs
     from surrogate.synthetic import write_synthetic_archive, write_synthetic_logs
@@ -233,6 +252,7 @@ SCRIPTS: dict[str, Callable[[Path], tuple]] = {
     "bench/level_1mm.py": bench_level_1mm,
     "bench/cantilever.py": bench_cantilever,
     "surrogate/ceilings.py": surrogate_ceilings,
+    "paper/stopping/measure.py": paper_stopping,
 }
 
 

@@ -184,7 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     for d in parse_designs(args.designs, cfg.designs):
         path = out / "histories" / f"{cfg.name}_{cfg.level}_d{d:02d}.json"
         record = json.loads(path.read_text()) if path.is_file() else run_history(cfg, d, args.iterations, path)
-        print(f"design {d}: {record['iterations']} iterations in {record['seconds']:.0f} s", flush=True)
+        print(f"design {d}: {record['iterations']} iterations in {record['seconds']:.0f} s", file=sys.stderr,
+              flush=True)
         records.append({**record, "materials": np.load(materials_path(path))["materials"]})
     result = {"command": " ".join(["python", repo_relative(Path(__file__))] + (argv or sys.argv[1:])),
               "config": repo_relative(Path(args.config)), "level": args.level, "iterations": args.iterations,
