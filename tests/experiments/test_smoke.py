@@ -199,6 +199,24 @@ def test_paper_stopping(smoke) -> None:
     assert result["machine"]["cpu"]
 
 
+def paper_compare(tmp: Path) -> tuple:
+    """The comparison with the paper on two committed designs of the linear sets."""
+    return run("paper/compare.py", "--sets", "lin", "--designs", "0-1", "--out", tmp / "out"), tmp / "out"
+
+
+def test_paper_compare(smoke) -> None:
+    proc, out = smoke("paper/compare.py")
+    result = printed_json(proc)
+    assert len(result["paper"]["rows"]) == 14 and result["paper"]["summary"]["returned_initial"] == 6
+    levels = {entry["about"]["level"] for entry in result["sets"]}
+    assert "4mm" in levels
+    four = next(e for e in result["sets"] if e["about"]["level"] == "4mm" and e["reading"] == "defaults")
+    assert [r["design"] for r in four["rows"]] == [0, 1]
+    assert all(r["source"] == "re-analysed design.npz" and r["spring_mJ"] > 0 for r in four["rows"])
+    assert "| paper | 2mm (printed) | lin | 20 | 6 of 20 |" in (out / "comparison.md").read_text()
+    assert (out / "pareto.png").read_bytes().startswith(PNG)
+
+
 def surrogate_ceilings(tmp: Path) -> tuple:
     from surrogate.archive import read_designs
     from surrogate.synthetic import write_synthetic_archive, write_synthetic_logs
@@ -253,6 +271,7 @@ SCRIPTS: dict[str, Callable[[Path], tuple]] = {
     "bench/cantilever.py": bench_cantilever,
     "surrogate/ceilings.py": surrogate_ceilings,
     "paper/stopping/measure.py": paper_stopping,
+    "paper/compare.py": paper_compare,
 }
 
 
