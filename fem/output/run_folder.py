@@ -156,7 +156,7 @@ def write_run(out_dir: str | Path, model: Model, design, settings, x_init: np.nd
         "energy_loss": ev.energy_loss,
         "energy_loss_W": ev.energy_loss_W,
         "structural_strain_energy_mJ": ev.structural_strain_energy_mJ, "spring_energy_mJ": ev.spring_energy_mJ,
-        "paper": paper_terms(scene, design, x_init),
+        "paper": paper_terms(model, design, x_init),
         "volume_fractions": {n: float(v) for n, v in zip(names, ev.volume_fractions, strict=True)},
         "threshold_volumes": volumes, "sealing": sealing, "iterations": design.iterations,
         "seconds": design.seconds, "seconds_per_iteration": design.seconds / max(design.iterations, 1),
@@ -172,14 +172,14 @@ def write_run(out_dir: str | Path, model: Model, design, settings, x_init: np.nd
 RETURNED_INITIAL_BELOW = 0.05
 
 
-def paper_terms(scene, design, x_init: np.ndarray) -> dict:
+def paper_terms(model: Model, design, x_init: np.ndarray) -> dict:
     """The design in the paper's terms: its cost (:func:`fem.physics.costs.paper_cost`), ``|D| / SE`` of the
     structure alone, the share of elements whose topology (``x_1 > 0.5``) changed from the start, whether it
     "returned the initial topology" in the paper's sense (:data:`RETURNED_INITIAL_BELOW`), and the first iterate
     whose ``|D| / SE`` lies in the paper's range (Table 1) with its SE and D (None when none did)."""
-    ev = design.evaluation
-    start = np.asarray(x_init).reshape(design.x.shape[0], -1)[0] > 0.5
-    end = np.asarray(design.x).reshape(design.x.shape[0], -1)[0] > 0.5
+    ev, scene = design.evaluation, model.scene
+    start = model.check_design(x_init, "initial design")[0] > 0.5  # grid-shaped or flat: flat, x fastest
+    end = model.check_design(design.x, "design")[0] > 0.5
     change = float(np.mean(start != end))
     out: dict[str, Any] = {"cost": None, "D_over_SE_mm_per_mJ": None, "topology_change": change,
                            "returned_initial_topology": bool(change < RETURNED_INITIAL_BELOW

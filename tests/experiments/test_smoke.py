@@ -164,6 +164,24 @@ def bench_optimize(tmp: Path) -> tuple:
                 tmp / "out.json"), tmp / "out.json")
 
 
+def bench_warm_starts(tmp: Path) -> tuple:
+    """Both arms on the miniature gripper's crisp design, two MMA iterations."""
+    return (run("bench/warm_starts.py", "--scene", _tiny_scene(tmp), "--late-design", _tiny_late_design(tmp),
+                "--iterations", "2", "--keep", "2", "--json", tmp / "out.json"), tmp / "out.json")
+
+
+def test_bench_warm_starts(smoke) -> None:
+    proc, path = smoke("bench/warm_starts.py")
+    result = printed_json(proc)
+    assert json.loads(path.read_text()) == result
+    assert set(result["arms"]) == {"warm", "projected"}
+    for arm in result["arms"].values():
+        assert len(arm["solves"]) >= 2 and all(s["iterations"] >= 0 for s in arm["solves"])
+        assert arm["solves"][1]["start_residuals"] is not None and math.isfinite(arm["final_cost"])
+    assert result["saving"] is None or result["saving"] <= 1.0
+    assert result["machine"]["cpu"]
+
+
 def bench_late_design(tmp: Path) -> tuple:
     return run("bench/late_design.py", "--scene", _tiny_scene(tmp), "--max-iter", "1", "--out", tmp / "run",
                "--design-file", tmp / "late.npz"), tmp / "late.npz"
@@ -272,6 +290,7 @@ SCRIPTS: dict[str, Callable[[Path], tuple]] = {
     "surrogate/ceilings.py": surrogate_ceilings,
     "paper/stopping/measure.py": paper_stopping,
     "paper/compare.py": paper_compare,
+    "bench/warm_starts.py": bench_warm_starts,
 }
 
 

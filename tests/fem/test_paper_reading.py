@@ -124,7 +124,9 @@ def test_a_run_records_the_paper_terms_and_counts_an_unchanged_topology_as_retur
     x0 = np.stack(scene.uniform_design())
     settings = Settings.from_dict({"cost": "lin", "max_iter": 3, "move": 0.01, "B": "1 W", "E_id": "0 W"})
     design = optimize(scene, x0, settings, progress=False, model=model)
-    terms = paper_terms(scene, design, x0)
+    terms = paper_terms(model, design, x0)
+    grid_shaped = np.stack([scene.grid.to_field(v) for v in x0])  # how the baseline passes its starts
+    assert paper_terms(model, design, grid_shaped) == terms
     ev = design.evaluation
     assert terms["cost"] == pytest.approx(design.cost_value, rel=1e-9)  # the paper reading's cost is the paper's
     assert terms["D_over_SE_mm_per_mJ"] == pytest.approx(abs(ev.output_displacement_mm) / ev.strain_energy_mJ)
@@ -135,3 +137,17 @@ def test_a_run_records_the_paper_terms_and_counts_an_unchanged_topology_as_retur
     assert result["paper"]["returned_initial_topology"] is True
     assert result["energy_loss_W"] == pytest.approx(ev.energy_loss * 1e9, rel=1e-12)
     assert result["structural_strain_energy_mJ"] == ev.strain_energy_mJ  # no spring: SE is the structure's
+
+
+def test_the_topology_change_compares_element_by_element_whatever_the_starts_layout() -> None:
+    """The baseline passes grid-shaped starts ``(m, nx, ny, nz)``, the design is flat ``(m, nel)`` with x fastest:
+    both must be compared in the same element order."""
+    scene = scene_from_dict(_paper_scene())
+    model = Model(scene)
+    x0 = np.random.default_rng(5).uniform(0.0, 1.0, size=(model.m, model.grid.n_elements))
+    design = optimize(scene, x0, Settings(cost="unpen", max_iter=1, move=0.01), progress=False, model=model)
+    by_hand = float(np.mean((x0[0] > 0.5) != (design.x[0] > 0.5)))
+    grid_shaped = np.stack([scene.grid.to_field(v) for v in x0])
+    assert paper_terms(model, design, x0)["topology_change"] == by_hand
+    assert paper_terms(model, design, grid_shaped)["topology_change"] == by_hand
+    assert by_hand < 0.2  # one step of 0.01 moves few elements across 0.5; a scrambled order would give ~0.5
