@@ -57,7 +57,7 @@ def paper_rows() -> list[dict]:
 
 def reanalysed_row(set_dir: Path, d: int, row: dict, model, settings, cfg) -> dict:
     """Row ``row`` of ``table.csv`` with the paper's terms from a fresh analysis of its committed design."""
-    from fem.output.run_folder import RETURNED_INITIAL_BELOW
+    from fem.output.run_folder import RETURNED_INITIAL_BELOW, topology_change
     from fem.physics.costs import paper_cost
     from loop.baseline.run import initial_variables
 
@@ -65,7 +65,7 @@ def reanalysed_row(set_dir: Path, d: int, row: dict, model, settings, cfg) -> di
         x = model.check_design(np.asarray(data["x"], dtype=float), "design")
     ev = model.evaluate(x, gradients=())
     x0 = model.check_design(initial_variables(cfg, model.scene, d)[0], "start")
-    change = float(np.mean((x0[0] > 0.5) != (x[0] > 0.5)))
+    change = topology_change(x0[0], x[0])
     closing = model.scene.output.closing_sign * ev.output_displacement_mm
     se = ev.structural_strain_energy_mJ
     return {"design": d, "status": row["status"],

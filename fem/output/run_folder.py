@@ -166,21 +166,36 @@ def write_run(out_dir: str | Path, model: Model, design, settings, x_init: np.nd
     return out
 
 
-#: A run "returned the initial topology" (the paper's failure) when fewer than this share of its elements changed
-#: between solid and void (``x_1`` at the 0.5 threshold) from the start to the end, or when it is no better than
-#: its start (status ``failed``).
+#: A run "returned the initial topology" (the paper's failure) when its topology differs from its start's in fewer
+#: than this share of the elements (:func:`topology_change`), or when it is no better than its start (status
+#: ``failed``).
 RETURNED_INITIAL_BELOW = 0.05
+
+
+def topology_change(start: np.ndarray, end: np.ndarray) -> float:
+    """The share of elements whose topology differs between a start and a design (flat ``x_1``, one order).
+
+    The design's topology is ``x_1 > 0.5``, ``k`` solid elements. A CPPN start is scaled to the volume limit, so
+    its values mostly lie below 0.5 (the paper's black-and-white pattern is its shape, not its level): its
+    topology is the ``k`` elements of largest ``x_1`` (ties in element order), so that both have ``k`` solid
+    elements and the measure is ``2 (k - overlap) / nel``, 0 when the design kept the pattern's shape, about
+    ``2 f (1 - f)`` for an unrelated one of solid fraction ``f``. For a uniform start it has no meaning.
+    """
+    solid = np.asarray(end) > 0.5
+    kept = np.zeros(solid.size, dtype=bool)
+    kept[np.argsort(-np.asarray(start), kind="stable")[:int(solid.sum())]] = True
+    return float(np.mean(kept != solid))
 
 
 def paper_terms(model: Model, design, x_init: np.ndarray) -> dict:
     """The design in the paper's terms: its cost (:func:`fem.physics.costs.paper_cost`), ``|D| / SE`` of the
     structure alone, the share of elements whose topology (``x_1 > 0.5``) changed from the start, whether it
-    "returned the initial topology" in the paper's sense (:data:`RETURNED_INITIAL_BELOW`), and the first iterate
+    "returned the initial topology" in the paper's sense (:func:`topology_change`, :data:`RETURNED_INITIAL_BELOW`),
+    and the first iterate
     whose ``|D| / SE`` lies in the paper's range (Table 1) with its SE and D (None when none did)."""
     ev, scene = design.evaluation, model.scene
-    start = model.check_design(x_init, "initial design")[0] > 0.5  # grid-shaped or flat: flat, x fastest
-    end = model.check_design(design.x, "design")[0] > 0.5
-    change = float(np.mean(start != end))
+    # grid-shaped or flat: both flat, x fastest
+    change = topology_change(model.check_design(x_init, "initial design")[0], model.check_design(design.x)[0])
     out: dict[str, Any] = {"cost": None, "D_over_SE_mm_per_mJ": None, "topology_change": change,
                            "returned_initial_topology": bool(change < RETURNED_INITIAL_BELOW
                                                              or design.status == "failed"),

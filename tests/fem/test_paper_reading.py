@@ -18,7 +18,8 @@ import pytest
 from fem.analysis import Model
 from fem.errors import FemError
 from fem.optim.optimize import Settings, optimize
-from fem.output.run_folder import RETURNED_INITIAL_BELOW, paper_terms, write_run
+from fem.output.io import json_safe
+from fem.output.run_folder import RETURNED_INITIAL_BELOW, paper_terms, topology_change, write_run
 from fem.physics.costs import PAPER_OUTPUT_NODES, CostFunction, paper_cost, power_in_model_units
 from fem.physics.darcy import ENERGY_LOSS_W_PER_MODEL_UNIT
 from fem.scene import load_scene, scene_from_dict
@@ -130,11 +131,10 @@ def test_a_run_records_the_paper_terms_and_counts_an_unchanged_topology_as_retur
     ev = design.evaluation
     assert terms["cost"] == pytest.approx(design.cost_value, rel=1e-9)  # the paper reading's cost is the paper's
     assert terms["D_over_SE_mm_per_mJ"] == pytest.approx(abs(ev.output_displacement_mm) / ev.strain_energy_mJ)
-    # the uniform start (x_1 = 0.3) is void at the 0.5 threshold; three steps of 0.01 cannot cross it
-    assert terms["topology_change"] < RETURNED_INITIAL_BELOW and terms["returned_initial_topology"]
+    assert 0.0 <= terms["topology_change"] <= 1.0
     write_run(tmp_path, model, design, settings, x0)
     result = json.loads((tmp_path / "result.json").read_text())
-    assert result["paper"]["returned_initial_topology"] is True
+    assert result["paper"] == json_safe(terms)
     assert result["energy_loss_W"] == pytest.approx(ev.energy_loss * 1e9, rel=1e-12)
     assert result["structural_strain_energy_mJ"] == ev.strain_energy_mJ  # no spring: SE is the structure's
 
@@ -146,8 +146,22 @@ def test_the_topology_change_compares_element_by_element_whatever_the_starts_lay
     model = Model(scene)
     x0 = np.random.default_rng(5).uniform(0.0, 1.0, size=(model.m, model.grid.n_elements))
     design = optimize(scene, x0, Settings(cost="unpen", max_iter=1, move=0.01), progress=False, model=model)
-    by_hand = float(np.mean((x0[0] > 0.5) != (design.x[0] > 0.5)))
+    by_hand = topology_change(x0[0], design.x[0])
     grid_shaped = np.stack([scene.grid.to_field(v) for v in x0])
     assert paper_terms(model, design, x0)["topology_change"] == by_hand
     assert paper_terms(model, design, grid_shaped)["topology_change"] == by_hand
-    assert by_hand < 0.2  # one step of 0.01 moves few elements across 0.5; a scrambled order would give ~0.5
+    assert by_hand < 0.1  # one step of 0.01 keeps the pattern; a scrambled order would give about 0.5
+
+
+def test_topology_change_reads_the_shape_of_a_start_below_the_threshold() -> None:
+    """A start scaled to a volume limit of 0.2 lies below 0.5 everywhere; a design that keeps its shape has changed
+    nothing, one that moves its solid elsewhere everything, a random one about 2 f (1 - f)."""
+    rng = np.random.default_rng(0)
+    pattern = rng.random(10_000)
+    start = 0.4 * pattern  # every value below 0.5
+    kept = (pattern > 0.8).astype(float)  # the pattern's top 20 %, solid
+    assert topology_change(start, kept) == 0.0 < RETURNED_INITIAL_BELOW
+    moved = (pattern < 0.2).astype(float)
+    assert topology_change(start, moved) == pytest.approx(0.4, abs=0.02)
+    unrelated = (rng.random(10_000) > 0.8).astype(float)
+    assert topology_change(start, unrelated) == pytest.approx(2 * 0.2 * 0.8, abs=0.03)
