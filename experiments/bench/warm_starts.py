@@ -13,7 +13,8 @@ Continues the paper-mesh optimisation (``lin``, n = 1, mg) from the committed cr
 For every elastic solve it records the CG iterations and the relative residual ``||K x0 - b|| / ||b||`` of each
 column's start. Decided before the run: the arms, the 10 iterations, the metric (the CG iterations of all solves
 but the first, summed). Prints JSON (and writes it with ``--json``): per arm the iterations per solve, the start
-residuals, the sum, the final cost, and ``saving`` = 1 - projected / warm.
+residuals, the sum, the final cost, the run's status, and ``saving`` = 1 - projected / warm (None unless both
+arms ran every iteration: a solve that misses its tolerance ends a run as failed).
 
 Usage::
 
@@ -76,7 +77,8 @@ def _arm(arm: str, iterations: int, keep: int, scene_path: str, late_design: str
     solver.solve = solve
     settings = Settings(cost="lin", n=1.0, max_iter=iterations, move=0.1, change_tol=1e-9)
     design = optimize(scene, np.load(late_design)["x"], settings, progress=False, model=model)
-    queue.put({"arm": arm, "solves": log, "iterations_after_first": sum(s["iterations"] for s in log[1:]),
+    queue.put({"arm": arm, "status": design.status, "reason": design.reason, "mma_iterations": design.iterations,
+               "solves": log, "iterations_after_first": sum(s["iterations"] for s in log[1:]),
                "final_cost": design.cost_value, "solver": design.evaluation.solves[-1]["method"]})
 
 
@@ -99,11 +101,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{arm}: {arms[arm]['iterations_after_first']} CG iterations after the first solve", file=sys.stderr,
               flush=True)
     warm, projected = arms["warm"]["iterations_after_first"], arms["projected"]["iterations_after_first"]
+    # the sums compare like with like only when both arms ran every iteration (a failed solve ends a run)
+    comparable = len(arms["warm"]["solves"]) == len(arms["projected"]["solves"]) and all(
+        a["status"] != "failed" for a in arms.values())
     result = {"command": " ".join(["python", repo_relative(Path(__file__))] + (argv if argv is not None
                                                                                 else sys.argv[1:])),
               "scene": repo_relative(args.scene), "late_design": repo_relative(args.late_design),
               "iterations": args.iterations, "keep": args.keep, "arms": arms,
-              "saving": 1.0 - projected / warm if warm else None, "machine": machine()}
+              "comparable": comparable, "saving": 1.0 - projected / warm if warm and comparable else None,
+              "machine": machine()}
     emit(result, args.json)
     return 0
 
