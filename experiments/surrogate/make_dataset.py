@@ -73,7 +73,7 @@ def set_config(out: Path, name: str, cost: str, n: float, seed: int, designs: in
         f'name = "{name}"\nlabel = "{cost}, n = {n:g} (surrogate dataset)"\nseed = {seed}\n'
         f'designs = {designs}\nstride = 5\ninit = "cppn"\nout = "{(out / "sets").as_posix()}"\nlevel = "4mm"\n\n'
         f'[levels]\n4mm = "{SCENE.as_posix()}"\n\n'
-        f'[optimize]\ncost = "{cost}"\nn = {n!r}\nmax_iter = {max_iter}\nmove = 0.1\n')
+        f'[optimize]\ncost = "{cost}"\nn = {n!r}\nmax_iter = {max_iter}\nmove = 0.1\nmean_change_tol = 0\n')
     return path
 
 

@@ -16,9 +16,10 @@
    are iterations here, one analysis each,
 
 until it converges (status ``converged``): the mean design change of a step
-falls below ``change_tol`` (the own MMA; NLopt stops itself when every
-variable changes by less than ``change_tol`` or the cost by less than 1e-6,
-relative), or the cost has settled, every cost of the last ``cost_window``
+falls below ``mean_change_tol``, or its largest change below ``change_tol``
+(the own MMA; NLopt stops itself when every variable changes by less than
+``1e-2 * change_tol`` or the cost by less than 1e-6, relative), or the cost
+has settled, every cost of the last ``cost_window``
 iterations within ``cost_tol`` (relative) of the last one, with the volume
 constraints met; or until a stopping rule fires:
 
@@ -110,10 +111,14 @@ class Settings:
     move : float
         MMA move limit as a fraction of the variable range, in (0, 1].
     change_tol : float
+        Converged when the largest change of a variable in a step, ``max |x_{k+1} - x_k|``, is below
+        ``change_tol``. Under a move limit of 0.1 a few variables keep moving the whole limit in every
+        iteration of a gripper run (measured: 0.094-0.1 at every iteration of 300, docs/method.md), so this
+        rule does not fire there; ``mean_change_tol`` is the one that does.
+    mean_change_tol : float
         Converged when the mean change of a variable in a step, ``mean |x_{k+1} - x_k|``, is below
-        ``change_tol`` (default 1e-4, 0.1 % of the default move limit). The largest change is no measure:
-        under a move limit of 0.1 a few variables keep moving the whole limit in every iteration of a run
-        (measured: 0.094-0.1 at every iteration of 300, docs/method.md), so a rule on it never fires.
+        ``mean_change_tol`` (default 1e-4, 0.1 % of the default move limit; 0 switches the rule off, as runs
+        made before it existed had it).
     cost_tol, cost_window : float, int
         Converged when the last ``cost_window`` costs all lie within
         ``cost_tol * |cost|`` of the last one (and the volumes are met).
@@ -139,7 +144,8 @@ class Settings:
     optimizer: str = "mma"
     max_iter: int = 200
     move: float = 0.1
-    change_tol: float = 1e-4
+    change_tol: float = 0.01
+    mean_change_tol: float = 1e-4
     cost_tol: float = 1e-3
     cost_window: int = 10
     checkpoint_every: int = 10
@@ -173,6 +179,10 @@ class Settings:
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise FemError(f"optimize.{name} must be a positive finite number, got {value!r}")
+        mean_tol = self.mean_change_tol
+        if isinstance(mean_tol, bool) or not (isinstance(mean_tol, (int, float)) and math.isfinite(mean_tol)
+                                              and mean_tol >= 0):
+            raise FemError(f"optimize.mean_change_tol must be a finite number >= 0 (0: the rule off), got {mean_tol!r}")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool):
             raise FemError(f"optimize.seed must be an integer, got {self.seed!r}")
 
@@ -242,6 +252,8 @@ def run_fingerprint(scene: Scene, settings: Settings, x0: np.ndarray) -> str:
     larger one (:meth:`_Loop.load`) to the design an uninterrupted run with that cap ends with.
     """
     fields = {k: v for k, v in settings.as_dict().items() if k != "max_iter"}
+    if fields["mean_change_tol"] == 0:  # the rule off, as in the runs written before it existed: their fingerprint
+        del fields["mean_change_tol"]
     blob = json.dumps({"scene": scene.raw, "settings": fields}, sort_keys=True, default=str)
     h = hashlib.sha256(blob.encode())
     h.update(np.ascontiguousarray(x0).tobytes())
@@ -494,7 +506,7 @@ class _Run:
         from fem.optim.nlopt_mma import NloptCCSA  # NLopt is imported only when used
 
         return NloptCCSA(loop.x.size, loop.m, 0.0, 1.0, algorithm=s.optimizer.removeprefix("nlopt_"),
-                         xtol=s.change_tol, ftol_rel=1e-6, inner_maxeval=s.inner_maxeval,
+                         xtol=1e-2 * s.change_tol, ftol_rel=1e-6, inner_maxeval=s.inner_maxeval,
                          dual_ftol_rel=s.dual_ftol_rel)
 
     def iterate(self) -> tuple[np.ndarray, str, str, tuple[Evaluation, float] | None]:
@@ -584,8 +596,11 @@ def _stopping_rule(history: list[dict], s: Settings, initial_cost: float, magnit
     """
     last = history[-1]
     mean_change = last.get("mean_change", last["change"])  # rows of checkpoints older than the mean: the max
-    if change_rule and mean_change < s.change_tol and last["max_constraint"] <= 1e-3:
-        return "converged", f"mean design change {mean_change:.2e} below {s.change_tol:g}"
+    if change_rule and last["max_constraint"] <= 1e-3:
+        if last["change"] < s.change_tol:
+            return "converged", f"design change {last['change']:.2e} below {s.change_tol:g}"
+        if mean_change < s.mean_change_tol:
+            return "converged", f"mean design change {mean_change:.2e} below {s.mean_change_tol:g}"
     costs = np.array([h["cost"] for h in history])
     if len(costs) >= s.cost_window and last["max_constraint"] <= 1e-3:
         window = costs[-s.cost_window:]

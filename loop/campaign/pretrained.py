@@ -106,5 +106,8 @@ def check_pair(init: InitModel, screening: Any, full: Any, where: str = "surroga
     diff = key_differences(pair.get("screening"), fidelity_key(screening), "screening") + \
         key_differences(pair.get("full"), fidelity_key(full), "full")
     if diff:
+        if all(".settings.mean_change_tol " in d for d in diff):
+            fix = ("its levels were made before the mean-change stopping rule existed: set [optimize] "
+                   "mean_change_tol = 0 (the rule off) to run them as they were made, or " + fix)
         raise LoopError(f"{where} = {init.given!r}: model {init.version} was trained for other fidelity levels: "
                         f"{'; '.join(diff[:3])}{' ...' if len(diff) > 3 else ''}; {fix}")

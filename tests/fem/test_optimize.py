@@ -257,18 +257,21 @@ def test_design_change_rule_reads_the_mean_change_not_the_largest() -> None:
     assert stop is not None and stop[0] == "converged" and "mean design change 5.00e-05" in stop[1]
     moving = [{**row, "mean_change": 5e-3} for row in pinned]
     assert _stopping_rule(moving, s, initial_cost=1.0, magnitude=1.0) is None
+    off = Settings(stall_window=100, mean_change_tol=0.0)  # the rule off, as before it existed
+    assert _stopping_rule(pinned, off, initial_cost=1.0, magnitude=1.0) is None
 
 
 def test_a_run_whose_design_stops_changing_at_move_0_1_ends_converged() -> None:
-    """The cantilever at the default move limit 0.1, the settled-cost and stall rules out of reach: the design-change
-    rule ends it, at a step whose largest change still exceeds the tolerance tenfold."""
+    """The cantilever at the default move limit 0.1, the largest-change, settled-cost and stall rules out of reach
+    (as they are on the gripper, where the largest change stays at the move limit): the mean-change rule at its
+    default ends it, at a step whose largest change still exceeds that tolerance tenfold."""
     scene = scene_from_dict(cantilever_2d(40, 20))
-    d = optimize(scene, scene.uniform_design(), Settings(cost="compliance", move=0.1, max_iter=300, cost_tol=1e-15,
-                                                         stall_window=1000), progress=False)
+    d = optimize(scene, scene.uniform_design(), Settings(cost="compliance", move=0.1, max_iter=300, change_tol=1e-9,
+                                                         cost_tol=1e-15, stall_window=1000), progress=False)
     assert d.status == "converged" and d.reason.startswith("mean design change"), d.reason
     assert d.iterations < 300
     last = d.history[-1]
-    assert last["mean_change"] < Settings().change_tol < 0.1 * last["change"]
+    assert last["mean_change"] < Settings().mean_change_tol < 0.1 * last["change"]
 
 
 def _failing_amg(model: Model):

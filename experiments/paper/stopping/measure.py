@@ -76,7 +76,7 @@ def run_history(cfg, d: int, iterations: int, path: Path) -> dict:
     scene = set_scene(cfg.scene_path)
     x0, _, _ = initial_variables(cfg, scene, d)
     x0 = x0.reshape(x0.shape[0], -1)
-    settings = replace(cfg.settings, max_iter=iterations, change_tol=1e-12, cost_tol=1e-15,
+    settings = replace(cfg.settings, max_iter=iterations, change_tol=1e-12, mean_change_tol=0.0, cost_tol=1e-15,
                        stall_window=iterations + 1, diverge_window=iterations + 1, checkpoint_every=iterations)
     model = Model(scene)
     maps: list[np.ndarray] = []
