@@ -582,3 +582,22 @@ def test_nlopt_writes_no_checkpoint_and_starts_over(tmp_path: Path) -> None:
     again = optimize(scene, scene.uniform_design(), settings, out_dir=tmp_path / "run", progress=False)
     assert not again.already_finished and again.iterations == first.iterations == 4
     np.testing.assert_array_equal(again.x, first.x)
+
+
+def test_the_mean_change_rule_off_has_the_fingerprint_of_runs_made_before_it() -> None:
+    """A checkpoint written before ``mean_change_tol`` existed recorded settings without it; with the rule off
+    (0) the fingerprint is computed from exactly those settings, so such a run resumes, and with it on it is
+    another run."""
+    import hashlib
+    import json
+
+    from fem.optim.optimize import run_fingerprint
+
+    scene = scene_from_dict(cantilever_2d(8, 4))
+    x0 = np.stack(scene.uniform_design())
+    before = {k: v for k, v in Settings(mean_change_tol=0.0).as_dict().items() if k not in ("max_iter",
+                                                                                             "mean_change_tol")}
+    h = hashlib.sha256(json.dumps({"scene": scene.raw, "settings": before}, sort_keys=True, default=str).encode())
+    h.update(np.ascontiguousarray(x0).tobytes())
+    assert run_fingerprint(scene, Settings(mean_change_tol=0.0), x0) == h.hexdigest()[:16]
+    assert run_fingerprint(scene, Settings(), x0) != h.hexdigest()[:16]

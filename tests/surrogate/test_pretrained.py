@@ -69,6 +69,22 @@ def test_the_quickstart_runs_the_levels_the_shipped_model_was_trained_for():
     assert card["fidelity_pair"] == {"screening": fidelity_key(cfg.screening), "full": fidelity_key(cfg.full)}
 
 
+def test_the_mean_change_rule_on_is_refused_with_the_fix_that_runs_the_shipped_levels(tmp_path):
+    """The shipped model's levels were made before ``mean_change_tol`` existed (the rule off); a quickstart copy that
+    leaves it at its default (1e-4) is another level, and the error says how to run the model's."""
+    from loop.campaign.config import load_config
+    from loop.errors import LoopError
+
+    text = QUICKSTART.read_text()
+    assert "mean_change_tol = 0\n" in text
+    copy = tmp_path / "quickstart.toml"
+    scenes = QUICKSTART.parent.parent / "scenes"
+    copy.write_text(text.replace("mean_change_tol = 0\n", "").replace('"../scenes/', f'"{scenes}/'))
+    with pytest.raises(LoopError, match=r"mean_change_tol \(None in the model's card, 0\.0001 here\).*set \[optimize\] "
+                                        r"mean_change_tol = 0"):
+        load_config(copy)
+
+
 @pytest.fixture(scope="module")
 def screening_run(tmp_path_factory):
     """One screening run of the quickstart's level (4 mm, 20 MMA iterations) of a random genome."""
