@@ -21,8 +21,10 @@ def cmd_baseline(args: argparse.Namespace) -> int:
     report = run_set(cfg, designs, workers=args.workers)
     div = report.diversity["all"]
     ok = sum(1 for r in report.rows if r["status"] in ("converged", "max_iter", "stalled"))
-    print(f"{cfg.name}: {len(report.rows)} of {cfg.designs} designs finished, {ok} succeeded; diversity "
-          f"(Hamming) {'-' if div['hamming'] is None else format(div['hamming'], '.4g')}")
+    returned = sum(1 for r in report.rows if r.get("returned_initial"))
+    print(f"{cfg.name}: {len(report.rows)} of {cfg.designs} designs finished, {ok} succeeded, {returned} returned "
+          f"the initial topology (the paper's failure); diversity (Hamming) "
+          f"{'-' if div['hamming'] is None else format(div['hamming'], '.4g')}")
     for name in ("table.md", "pareto.png"):
         if name in report.files:
             print(f"  {name}: {report.files[name]}")

@@ -49,6 +49,39 @@ def test_a_set_writes_its_table_with_one_row_per_design(cppn_set):
     assert summary["finished"] == 3 and summary["counts"] == {"max_iter": 3} and len(summary["points"]) == 3
 
 
+def test_the_table_and_summary_are_in_the_paper_terms(cppn_set):
+    """Table 1's columns (the paper's cost, SE without spring, EL in W, D/SE) and the paper's failure, counted."""
+    cfg, _ = cppn_set
+    with open(cfg.set_dir / "table.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    for r in rows:
+        result = json.loads((cfg.design_dir(int(r["design"])) / "result.json").read_text())
+        assert float(r["EL_W"]) == pytest.approx(1e9 * float(r["EL"]), rel=1e-12)
+        assert float(r["SE_struct_mJ"]) + float(r["spring_mJ"]) == pytest.approx(float(r["SE_mJ"]), rel=1e-12)
+        assert float(r["paper_cost"]) == pytest.approx(result["paper"]["cost"], rel=1e-12)
+        assert float(r["D_over_SE"]) == pytest.approx(abs(float(r["D_mm"])) / float(r["SE_struct_mJ"]), rel=1e-12)
+        assert r["returned_initial"] in ("True", "False") and 0 <= float(r["topology_change"]) <= 1
+    summary = json.loads((cfg.set_dir / "summary.json").read_text())
+    assert summary["returned_initial_known"] == 3
+    assert summary["returned_initial_topology"] == sum(r["returned_initial"] == "True" for r in rows)
+    md = (cfg.set_dir / "table.md").read_text()
+    assert "| returned initial | cost | paper cost | SE (mJ) | D (mm) | EL (W) | D/SE (mm/mJ) |" in md
+    assert "returned the initial topology (the paper's failure)" in md
+
+
+@pytest.mark.parametrize("name, cost", [("unpen", "unpen"), ("lin", "lin"), ("exp_n1", "exp"), ("exp_n2", "exp"),
+                                        ("exp_n4", "exp")])
+def test_the_paper_reading_configs_use_the_paper_scene_and_fixed_penalty(name, cost):
+    path = Path(__file__).resolve().parents[2] / "experiments" / "paper" / "reading" / f"{name}.toml"
+    cfg = load_config(path)
+    assert (cfg.name, cfg.settings.cost, cfg.level, cfg.scene_path.name) == (name, cost, "2mm", "gripper_paper.toml")
+    assert cfg.set_dir.parts[-3:] == ("paper-reading", "2mm", name)
+    if cost == "lin":
+        assert (cfg.settings.B, cfg.settings.E_id) == (1e-9, 0.0)  # 1 W and 0 W in the model's units
+    if cost == "exp":
+        assert cfg.settings.B == pytest.approx(1643.7e-9) and cfg.settings.A == pytest.approx(1643.7)
+
+
 def test_each_design_folder_holds_run_genome_and_pictures(cppn_set):
     cfg, _ = cppn_set
     scene = scene_of(cfg.scene_path)
