@@ -235,6 +235,31 @@ def test_paper_compare(smoke) -> None:
     assert (out / "pareto.png").read_bytes().startswith(PNG)
 
 
+def paper_commit_results(tmp: Path) -> tuple:
+    """A tiny set of two designs, one finished and one with its folder only, copied into a results folder."""
+    from loop.baseline.run import load_config, run_set
+
+    cfg = load_config(write_set_config(tmp / "set", name="lin", designs=2, max_iter=1))
+    run_set(cfg, [0], workers=1, log=None)
+    (cfg.design_dir(1)).mkdir(parents=True, exist_ok=True)
+    return run("paper/commit_results.py", cfg.set_dir, tmp / "results" / "tiny" / "lin"), cfg, tmp / "results"
+
+
+def test_paper_commit_results(smoke) -> None:
+    import numpy as np
+
+    proc, cfg, results = smoke("paper/commit_results.py")
+    out = printed_json(proc)
+    assert out["designs"] == ["design_00"] and out["unfinished"] == ["design_01"]
+    dst = results / "tiny" / "lin"
+    assert {"table.csv", "table.md", "summary.json", "set.json", "../pareto.png"} <= set(out["files"])
+    with np.load(dst / "design_00" / "design.npz") as copied, np.load(cfg.design_dir(0) / "design.npz") as run_:
+        assert copied.files == ["x"] and np.array_equal(copied["x"], run_["x"])
+    assert json.loads((dst / "design_00" / "result.json").read_text())["cost"] == json.loads(
+        (cfg.design_dir(0) / "result.json").read_text())["cost"]
+    assert (results / "tiny" / "pareto.png").read_bytes().startswith(PNG)
+
+
 def surrogate_ceilings(tmp: Path) -> tuple:
     from surrogate.archive import read_designs
     from surrogate.synthetic import write_synthetic_archive, write_synthetic_logs
@@ -291,6 +316,7 @@ SCRIPTS: dict[str, Callable[[Path], tuple]] = {
     "paper/stopping/measure.py": paper_stopping,
     "paper/compare.py": paper_compare,
     "bench/warm_starts.py": bench_warm_starts,
+    "paper/commit_results.py": paper_commit_results,
 }
 
 
