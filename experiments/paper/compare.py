@@ -68,7 +68,11 @@ def reanalysed_row(set_dir: Path, d: int, row: dict, model, settings, cfg) -> di
     change = topology_change(x0[0], x[0])
     closing = model.scene.output.closing_sign * ev.output_displacement_mm
     se = ev.structural_strain_energy_mJ
+    recorded = json.loads((set_dir / f"design_{d:02d}" / "result.json").read_text()).get("paper") or {}
+    first = recorded.get("first_in_paper_range") or {}
     return {"design": d, "status": row["status"],
+            "first_paper_iteration": first.get("iteration"), "first_paper_SE_mJ": first.get("SE_mJ"),
+            "first_paper_D_mm": first.get("D_mm"),
             "returned_initial": bool(change < RETURNED_INITIAL_BELOW or row["status"] == "failed"),
             "topology_change": change, "cost": float(row["cost"]) if row["cost"] else None,
             "paper_cost": paper_cost(settings.cost, settings.n, closing, se, ev.energy_loss_W),
@@ -99,7 +103,9 @@ def table_row(row: dict, kind: str, n: float) -> dict:
             "paper_cost": num("paper_cost") if row.get("paper_cost") not in (None, "") else
             paper_cost(kind, n, -d, se, el_w), "SE_struct_mJ": se, "spring_mJ": num("spring_mJ"), "D_mm": d,
             "EL_W": el_w, "D_over_SE": abs(d) / se, "sealed": row["sealed"] == "True",
-            "iterations": int(row["iterations"]) if row.get("iterations") else None, "source": source}
+            "iterations": int(row["iterations"]) if row.get("iterations") else None, "source": source,
+            "first_paper_iteration": int(num("first_paper_iteration")) if num("first_paper_iteration") is not None
+            else None, "first_paper_SE_mJ": num("first_paper_SE_mJ"), "first_paper_D_mm": num("first_paper_D_mm")}
 
 
 def set_rows(set_dir: Path, designs: list[int]) -> tuple[list[dict], dict]:
@@ -143,11 +149,14 @@ def summarise(rows: list[dict]) -> dict:
         return statistics.median(vals) if vals else None
 
     known = [r for r in rows if r.get("returned_initial") is not None]
+    passed = [r for r in ok if r.get("first_paper_iteration") is not None]
     return {"designs": len(rows), "returned_initial": sum(1 for r in known if r["returned_initial"]),
             "returned_initial_known": len(known), "found_a_design": len(ok),
             "airtight": sum(1 for r in ok if r["sealed"]),
             **{f"{k}_range": span(k) for k in ("D_mm", "SE_struct_mJ", "EL_W", "paper_cost", "D_over_SE")},
-            **{f"{k}_median": median(k) for k in ("D_mm", "SE_struct_mJ", "EL_W", "paper_cost", "D_over_SE")}}
+            **{f"{k}_median": median(k) for k in ("D_mm", "SE_struct_mJ", "EL_W", "paper_cost", "D_over_SE")},
+            "passed_paper_range": len(passed),
+            **{f"{k}_median": median(k) for k in ("first_paper_iteration", "first_paper_SE_mJ", "first_paper_D_mm")}}
 
 
 def _fmt(v, digits: int = 3) -> str:
@@ -183,6 +192,18 @@ def markdown(result: dict) -> str:
         lines.append(f"| {entry['reading']} | {a['level']} | {a['set']} | {_fmt(s['D_mm_median'])} | "
                      f"{_fmt(s['SE_struct_mJ_median'])} | {_fmt(s['EL_W_median'])} | "
                      f"{_fmt(s['paper_cost_median'], 4)} | {_fmt(s['D_over_SE_median'])} | {source} |")
+    recorded = [e for e in result["sets"][1:] if e["summary"].get("passed_paper_range")]
+    if recorded:
+        lines += ["", "Where the runs passed through the paper's regime (the first iterate with D/SE in the paper's "
+                  "12-24 mm/mJ, recorded by runs of this code; medians over the designs that did) and where they "
+                  "ended:", "", "| reading | level | set | passed | iteration | SE there (mJ) | D there (mm) | "
+                  "final SE (mJ) | final D (mm) |", "|---|---|---|---|---|---|---|---|---|"]
+        for entry in recorded:
+            s, a = entry["summary"], entry["about"]
+            lines.append(f"| {entry['reading']} | {a['level']} | {a['set']} | {s['passed_paper_range']} of "
+                         f"{s['found_a_design']} | {_fmt(s['first_paper_iteration_median'])} | "
+                         f"{_fmt(s['first_paper_SE_mJ_median'])} | {_fmt(s['first_paper_D_mm_median'])} | "
+                         f"{_fmt(s['SE_struct_mJ_median'])} | {_fmt(s['D_mm_median'])} |")
     return "\n".join(lines) + "\n"
 
 
