@@ -10,11 +10,13 @@ Continues the paper-mesh optimisation (``lin``, n = 1, mg) from the committed cr
   ``x0 = V (V^T K V)^+ V^T b`` (Fischer's projection for sequences of systems; ``2 keep + 2`` products with ``K``
   per solve).
 
-For every elastic solve it records the CG iterations and the relative residual ``||K x0 - b|| / ||b||`` of each
-column's start. Decided before the run: the arms, the 10 iterations, the metric (the CG iterations of all solves
-but the first, summed). Prints JSON (and writes it with ``--json``): per arm the iterations per solve, the start
-residuals, the sum, the final cost, the run's status, and ``saving`` = 1 - projected / warm (None unless both
-arms ran every iteration: a solve that misses its tolerance ends a run as failed).
+Each arm runs with each CG coefficient of ``--cg`` (the mg option ``cg``: ``standard``, Fletcher-Reeves, and
+``flexible``, Polak-Ribiere). For every elastic solve it records the CG iterations and the relative residual
+``||K x0 - b|| / ||b||`` of each column's start. Decided before the run: the arms, the 10 iterations, the metric
+(the CG iterations of all solves but the first, summed). Prints JSON (and writes it with ``--json``): per arm the
+iterations per solve, the start residuals, the sum, the final cost, the run's status, and per CG ``saving`` =
+1 - projected / warm (None unless both arms ran every iteration: a solve that misses its tolerance ends a run as
+failed).
 
 Usage::
 
@@ -26,6 +28,7 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -48,13 +51,13 @@ def galerkin_start(A, V: np.ndarray, b: np.ndarray) -> np.ndarray:
     return V @ ((Q[:, keep] / w[keep]) @ (Q[:, keep].T @ (V.T @ b)))
 
 
-def _arm(arm: str, iterations: int, keep: int, scene_path: str, late_design: str, queue) -> None:
+def _arm(arm: str, cg: str, iterations: int, keep: int, scene_path: str, late_design: str, queue) -> None:
     from fem.analysis import Model
     from fem.optim.optimize import Settings, optimize
     from fem.scene import load_scene
-    from loop.cli import with_solver
 
-    scene = with_solver(load_scene(scene_path), "mg")
+    scene = load_scene(scene_path)
+    scene = replace(scene, elastic_solver=("mg", {"cg": cg}), pressure_solver=("mg", {"cg": cg}))
     model = Model(scene)
     solver = model.elastic_solver
     shipped = solver.solve
@@ -77,8 +80,9 @@ def _arm(arm: str, iterations: int, keep: int, scene_path: str, late_design: str
     solver.solve = solve
     settings = Settings(cost="lin", n=1.0, max_iter=iterations, move=0.1, change_tol=1e-9)
     design = optimize(scene, np.load(late_design)["x"], settings, progress=False, model=model)
-    queue.put({"arm": arm, "status": design.status, "reason": design.reason, "mma_iterations": design.iterations,
-               "solves": log, "iterations_after_first": sum(s["iterations"] for s in log[1:]),
+    queue.put({"arm": arm, "cg": cg, "status": design.status, "reason": design.reason,
+               "mma_iterations": design.iterations, "solves": log,
+               "iterations_after_first": sum(s["iterations"] for s in log[1:]),
                "final_cost": design.cost_value, "solver": design.evaluation.solves[-1]["method"]})
 
 
@@ -88,28 +92,34 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--keep", type=int, default=4, help="solves whose solution columns span the projection (4)")
     parser.add_argument("--scene", default=str(SCENE))
     parser.add_argument("--late-design", default=str(LATE_DESIGN))
+    parser.add_argument("--cg", default="standard,flexible", help="the CG coefficients to run each arm with")
     parser.add_argument("--json", help="also write the result to this file")
     args = parser.parse_args(argv)
     ctx = mp.get_context("spawn")
     arms = {}
-    for arm in ("warm", "projected"):
-        queue = ctx.Queue()
-        proc = ctx.Process(target=_arm, args=(arm, args.iterations, args.keep, args.scene, args.late_design, queue))
-        proc.start()
-        arms[arm] = queue.get()
-        proc.join()
-        print(f"{arm}: {arms[arm]['iterations_after_first']} CG iterations after the first solve", file=sys.stderr,
-              flush=True)
-    warm, projected = arms["warm"]["iterations_after_first"], arms["projected"]["iterations_after_first"]
-    # the sums compare like with like only when both arms ran every iteration (a failed solve ends a run)
-    comparable = len(arms["warm"]["solves"]) == len(arms["projected"]["solves"]) and all(
-        a["status"] != "failed" for a in arms.values())
+    for cg in args.cg.split(","):
+        for arm in ("warm", "projected"):
+            queue = ctx.Queue()
+            proc = ctx.Process(target=_arm, args=(arm, cg, args.iterations, args.keep, args.scene, args.late_design,
+                                                  queue))
+            proc.start()
+            arms[f"{arm}/{cg}"] = queue.get()
+            proc.join()
+            print(f"{arm}/{cg}: {arms[f'{arm}/{cg}']['iterations_after_first']} CG iterations after the first solve",
+                  file=sys.stderr, flush=True)
+
+    def saving(cg: str) -> float | None:
+        """1 - projected / warm for one CG, when both arms ran every iteration (a failed solve ends a run)."""
+        warm, projected = arms[f"warm/{cg}"], arms[f"projected/{cg}"]
+        if len(warm["solves"]) != len(projected["solves"]) or "failed" in (warm["status"], projected["status"]):
+            return None
+        return 1.0 - projected["iterations_after_first"] / warm["iterations_after_first"]
+
     result = {"command": " ".join(["python", repo_relative(Path(__file__))] + (argv if argv is not None
                                                                                 else sys.argv[1:])),
               "scene": repo_relative(args.scene), "late_design": repo_relative(args.late_design),
               "iterations": args.iterations, "keep": args.keep, "arms": arms,
-              "comparable": comparable, "saving": 1.0 - projected / warm if warm and comparable else None,
-              "machine": machine()}
+              "saving": {cg: saving(cg) for cg in args.cg.split(",")}, "machine": machine()}
     emit(result, args.json)
     return 0
 

@@ -23,7 +23,9 @@ Backends
     steps), ``smoothing_ratio`` (10), ``reuse`` ('never' | 'always' | 'auto'),
     ``rebuild_factor`` (1.5), ``threads`` (0: ``OMP_NUM_THREADS`` or the cores), ``precision``
     ('single' | 'double': the V-cycle's arithmetic; CG is float64), ``engine`` ('auto' | 'scipy' | 'torch': where CG
-    and the cycle run; 'auto' is torch from 50,000 dofs on), ``device`` ('auto' | 'cpu' | 'cuda', for the torch engine).
+    and the cycle run; 'auto' is torch from 50,000 dofs on), ``device`` ('auto' | 'cpu' | 'cuda', for the torch engine),
+    ``cg`` ('flexible' | 'standard': the Polak-Ribiere or Fletcher-Reeves coefficient; flexible is robust to the
+    float32 cycle's slight asymmetry).
 ``'auto'``
     ``'mg'`` for systems of at least :data:`AUTO_MG_DOFS` free dofs, ``'direct'`` below, each with its
     defaults (no options): measured on the paper mesh (101,634 elastic dofs), a run's grey phase took 2.1x
@@ -55,7 +57,7 @@ _AMG_DEFAULTS = {"tol": 1e-8, "maxiter": 500, "strength": ("symmetric", {"theta"
                  "rebuild_factor": 1.5, "max_coarse": 1000}
 _MG_DEFAULTS = {"tol": 1e-7, "maxiter": 300, "coarse_max": 20_000, "levels": 0, "degree": 2, "smoothing_ratio": 10.0,
                 "reuse": "never", "rebuild_factor": 1.5, "threads": 0, "precision": "single",
-                "engine": "auto", "device": "auto"}
+                "engine": "auto", "device": "auto", "cg": "flexible"}
 
 
 def make_solver(option: SolverOption, near_nullspace: np.ndarray | None = None,

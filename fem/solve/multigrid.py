@@ -317,6 +317,12 @@ class MultigridSolver(LinearSolver):
         core), SciPy below (where copying the levels to torch costs more than it saves).
     device : {'auto', 'cpu', 'cuda'}
         ``engine = 'torch'``: the torch device (``'auto'``: CUDA when present, else the CPU).
+    cg : {'flexible', 'standard'}
+        The CG coefficient: ``'flexible'`` (Polak-Ribiere, :func:`fem.solve.refine.block_pcg`), robust to the
+        float32 V-cycle's slight asymmetry, or ``'standard'`` (Fletcher-Reeves). Measured on ten crisp paper-mesh
+        iterations (``experiments/bench/warm_starts.py``): the standard one stagnated at a relative residual of
+        3.4e-4 from a projected start and hit ``maxiter``, the flexible one converged in 31; from the shipped warm
+        starts the flexible one took 0-2 more iterations a solve (docs/results.md).
     """
 
     name = "mg"
@@ -324,8 +330,11 @@ class MultigridSolver(LinearSolver):
     def __init__(self, dofs: GridDofs, tol: float = 1e-7, maxiter: int = 300, coarse_max: int = 20_000,
                  levels: int = 0, degree: int = 2, smoothing_ratio: float = 10.0, reuse: str = "never",
                  rebuild_factor: float = 1.5, threads: int = 0, precision: str = "single", engine: str = "auto",
-                 device: str = "auto") -> None:
+                 device: str = "auto", cg: str = "flexible") -> None:
         super().__init__(tol)
+        if cg not in ("flexible", "standard"):
+            raise FemError(f"mg option cg must be 'flexible' or 'standard', got {cg!r}")
+        self.flexible = cg == "flexible"
         if engine not in ("auto", "scipy", "torch"):
             raise FemError(f"mg option engine must be 'auto', 'scipy' or 'torch', got {engine!r}")
         if engine == "auto":
@@ -383,10 +392,11 @@ class MultigridSolver(LinearSolver):
         cols = b[:, None] if b.ndim == 1 else b
         start = None if x0 is None else (x0[:, None] if x0.ndim == 1 else x0)
         if self._torch is not None:
-            x, iterations, ok = self._torch.pcg(cols, start, self.tol, self.maxiter)
+            x, iterations, ok = self._torch.pcg(cols, start, self.tol, self.maxiter, self.flexible)
         else:
             product = _Columns(self.hierarchy.fine_product)
-            x, iterations, ok = block_pcg(product, cols, self.hierarchy.apply, self.tol, self.maxiter, start)
+            x, iterations, ok = block_pcg(product, cols, self.hierarchy.apply, self.tol, self.maxiter, start,
+                                          self.flexible)
         self._failure = "" if ok else f"CG reached maxiter = {self.maxiter}"
         if self.reuse == "auto":
             if self._baseline is None:

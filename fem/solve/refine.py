@@ -22,8 +22,15 @@ def block_pcg(
     tol: float,
     maxiter: int,
     x0: np.ndarray | None = None,
+    flexible: bool = False,
 ) -> tuple[np.ndarray, int, bool]:
     """Independent PCG runs on the columns of ``b`` sharing each preconditioner call.
+
+    With ``flexible`` the search directions use the Polak-Ribiere coefficient
+    ``beta = r_{k+1}^T (z_{k+1} - z_k) / r_k^T z_k`` instead of Fletcher-Reeves'
+    ``r_{k+1}^T z_{k+1} / r_k^T z_k``: the same method for a fixed SPD preconditioner in exact
+    arithmetic, and one that keeps converging when the preconditioner is slightly non-symmetric
+    or varies (a float32 V-cycle; flexible CG, Notay 2000), at the price of one more block.
 
     Parameters
     ----------
@@ -37,6 +44,8 @@ def block_pcg(
     maxiter : int
     x0 : array, shape (n, k), optional
         Starting guess (warm start).
+    flexible : bool
+        Polak-Ribiere instead of Fletcher-Reeves (above).
 
     Returns
     -------
@@ -76,9 +85,11 @@ def block_pcg(
         if not active.any():
             return x, it, True
         idx = np.nonzero(active)[0]
+        z_old = z[:, idx] if flexible else None
         z[:, idx] = apply_m(r[:, idx])
         rz_new = np.einsum("ij,ij->j", r[:, idx], z[:, idx])
-        beta = np.where(restart[idx], 0.0, rz_new / rz[idx])
+        numerator = np.einsum("ij,ij->j", r[:, idx], z[:, idx] - z_old) if flexible else rz_new
+        beta = np.where(restart[idx], 0.0, numerator / rz[idx])
         p[:, idx] = z[:, idx] + beta * p[:, idx]
         rz[idx] = rz_new
         restart[idx] = False

@@ -137,9 +137,11 @@ class TorchCycle:
     def precondition(self, r):
         return self.vcycle(r.to(self.dtype)).to(r.dtype)
 
-    def pcg(self, b: np.ndarray, x0: np.ndarray | None, tol: float, maxiter: int) -> tuple[np.ndarray, int, bool]:
+    def pcg(self, b: np.ndarray, x0: np.ndarray | None, tol: float, maxiter: int,
+            flexible: bool = False) -> tuple[np.ndarray, int, bool]:
         """Block PCG on ``A x = b`` (``b`` of shape ``(n, k)``); returns ``x``, the iterations of the slowest column,
-        and whether every column converged."""
+        and whether every column converged. ``flexible``: the Polak-Ribiere coefficient
+        (:func:`fem.solve.refine.block_pcg`)."""
         torch = _torch()
         A = self.fine
         B = torch.from_numpy(np.ascontiguousarray(b, dtype=np.float64)).to(self.device)
@@ -169,9 +171,11 @@ class TorchCycle:
                 restart |= redo
             if not bool(active.any()):
                 return X.cpu().numpy(), it, True
+            Z_old = Z
             Z = self.precondition(R)
             rz_new = (R * Z).sum(dim=0)
-            beta = torch.where(active & ~restart, rz_new / rz, torch.zeros_like(rz))
+            numerator = (R * (Z - Z_old)).sum(dim=0) if flexible else rz_new
+            beta = torch.where(active & ~restart, numerator / rz, torch.zeros_like(rz))
             P = Z + beta * P
             rz = torch.where(active, rz_new, rz)
             restart = torch.zeros_like(active)

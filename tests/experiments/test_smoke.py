@@ -174,11 +174,12 @@ def test_bench_warm_starts(smoke) -> None:
     proc, path = smoke("bench/warm_starts.py")
     result = printed_json(proc)
     assert json.loads(path.read_text()) == result
-    assert set(result["arms"]) == {"warm", "projected"}
+    assert set(result["arms"]) == {"warm/standard", "projected/standard", "warm/flexible", "projected/flexible"}
     for arm in result["arms"].values():
         assert len(arm["solves"]) >= 2 and all(s["iterations"] >= 0 for s in arm["solves"])
         assert arm["solves"][1]["start_residuals"] is not None and math.isfinite(arm["final_cost"])
-    assert result["saving"] is None or result["saving"] <= 1.0
+    assert set(result["saving"]) == {"standard", "flexible"}
+    assert all(v is None or v <= 1.0 for v in result["saving"].values())
     assert result["machine"]["cpu"]
 
 

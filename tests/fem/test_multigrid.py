@@ -263,3 +263,50 @@ def test_the_torch_engine_on_cuda_agrees_with_scipy() -> None:
     assert info.converged and "dense-cholesky" in info.method and info.method.endswith("torch-cuda")
     exact = spla.spsolve(A.tocsc(), b)
     np.testing.assert_allclose(x, exact, rtol=0, atol=1e-6 * np.abs(exact).max())
+
+
+def _poisson_1d(n: int = 400):
+    return sp.diags([-np.ones(n - 1), 2.0 * np.ones(n) + 1e-3, -np.ones(n - 1)], [-1, 0, 1], format="csr")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_flexible_cg_keeps_converging_under_a_changing_preconditioner(seed: int) -> None:
+    """Damped Jacobi sweeps whose damping changes at every call: the standard (Fletcher-Reeves) recurrence loses its
+    conjugacy and needs over twice the iterations of the flexible (Polak-Ribiere) one (measured 1,050-1,240 against
+    446-456 on this system)."""
+    from fem.solve.refine import block_pcg
+
+    A = _poisson_1d()
+    b = np.random.default_rng(0).standard_normal((A.shape[0], 2))
+    counts = {}
+    for flexible in (False, True):
+        rng = np.random.default_rng(seed)
+
+        def apply_m(R, rng=rng):
+            w = rng.uniform(0.2, 1.0)
+            X = np.zeros_like(R)
+            for _ in range(3):
+                X = X + w * (R - A @ X) / 2.0
+            return X
+
+        x, counts[flexible], ok = block_pcg(A, b, apply_m, 1e-8, 3000, None, flexible)
+        assert ok and np.all(np.linalg.norm(b - A @ x, axis=0) <= 1e-8 * np.linalg.norm(b, axis=0))
+    assert counts[True] < 0.5 * counts[False], counts
+
+
+def test_flexible_and_standard_cg_agree_under_a_fixed_spd_preconditioner() -> None:
+    from fem.solve.refine import block_pcg
+
+    A = _poisson_1d()
+    b = np.random.default_rng(1).standard_normal((A.shape[0], 2))
+    d = A.diagonal()
+    runs = {f: block_pcg(A, b, lambda R: R / d[:, None], 1e-10, 3000, None, f) for f in (False, True)}
+    assert runs[False][2] and runs[True][2]
+    assert abs(runs[True][1] - runs[False][1]) <= 0.05 * runs[False][1]
+    np.testing.assert_allclose(runs[True][0], runs[False][0], rtol=1e-7, atol=1e-9 * np.abs(runs[False][0]).max())
+
+
+def test_mg_cg_option_is_checked() -> None:
+    dofs = GridDofs((2, 2, 2), 3, np.ones(3 * 27, dtype=bool))
+    with pytest.raises(FemError, match="mg option cg must be 'flexible' or 'standard'"):
+        make_solver(("mg", {"cg": "fletcher"}), grid_dofs=dofs)
