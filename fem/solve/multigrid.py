@@ -320,9 +320,9 @@ class MultigridSolver(LinearSolver):
     cg : {'flexible', 'standard'}
         The CG coefficient: ``'flexible'`` (Polak-Ribiere, :func:`fem.solve.refine.block_pcg`), robust to the
         float32 V-cycle's slight asymmetry, or ``'standard'`` (Fletcher-Reeves). Measured on ten crisp paper-mesh
-        iterations (``experiments/bench/warm_starts.py``): the standard one stagnated at a relative residual of
-        3.4e-4 from a projected start and hit ``maxiter``, the flexible one converged in 31; from the shipped warm
-        starts the flexible one took 0-2 more iterations a solve (docs/results.md).
+        iterations (``experiments/bench/warm_starts.py``): from projected starts the standard one stagnated at a
+        relative residual of 3.4e-4 and hit ``maxiter``, the flexible one converged in every solve (26-32
+        iterations); from the shipped warm starts the flexible one took 1.9 % more iterations (docs/results.md).
     """
 
     name = "mg"
