@@ -297,6 +297,22 @@ def test_run_folder_names_the_keys_that_differ_and_resumes_the_same_run(tmp_path
     RunFolder(tmp_path / "R", overwrite=True).check(scene, other, x0)  # allowed: it will replace the run
 
 
+def test_a_run_folder_recorded_before_the_mean_change_rule_is_the_run_with_the_rule_off(tmp_path: Path) -> None:
+    from fem.output.run_folder import RunFolder
+
+    scene = scene_from_dict(_gripper())
+    x0 = scene.uniform_design()
+    off = Settings(**{**SETTINGS.as_dict(), "mean_change_tol": 0.0})
+    RunFolder(tmp_path / "R").start(scene, off, x0)
+    config = tmp_path / "R" / "config.json"
+    recorded = json.loads(config.read_text())
+    del recorded["settings"]["mean_change_tol"]  # as a run written before the setting existed
+    config.write_text(json.dumps(recorded))
+    RunFolder(tmp_path / "R").check(scene, off, x0)  # the same run
+    with pytest.raises(FemError, match=r"settings\.mean_change_tol \(absent -> 0\.0001\)"):
+        RunFolder(tmp_path / "R").check(scene, Settings(**{**SETTINGS.as_dict(), "mean_change_tol": 1e-4}), x0)
+
+
 def test_run_folder_that_could_not_start_is_removed(tmp_path: Path) -> None:
     from fem.output.run_folder import RunFolder
 
