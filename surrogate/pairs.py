@@ -7,8 +7,9 @@ Its card's ``fidelity_pair`` holds the :func:`level_key` of both levels:
 * ``scene_content_sha256``: the SHA-256 of the resolved scene (its dict as JSON with sorted keys, so a
   comment or the file's path does not matter, but every number, material, support and pressure model does);
 * ``settings``: every optimiser setting that changes the design (all of them but ``checkpoint_every`` and
-  ``seed``, which is only recorded). ``mean_change_tol = 0`` (the mean-change stopping rule off) is left out,
-  so that a level run with the rule off has the key of the levels made before the rule existed.
+  ``seed``, which is only recorded), less those at the value older records ran under
+  (:func:`fem.optim.optimize.comparable_settings`: ``mean_change_tol = 0``, the rule off), so that such a level
+  has the key of the levels made before the setting existed.
 
 :func:`run_folder_key` reads the same key from a run folder's ``config.json``, so a screening folder can
 be checked against the card before it is scored (:func:`check_run_folder`).
@@ -34,9 +35,9 @@ NEUTRAL_SETTINGS = ("checkpoint_every", "seed")
 def level_key(scene: Mapping[str, Any], settings: Mapping[str, Any]) -> dict[str, Any]:
     """The key of a fidelity level: the resolved scene dict and the optimiser settings (module docstring)."""
     blob = json.dumps(json.loads(json.dumps(dict(scene), default=str)), sort_keys=True).encode()
-    kept = {k: v for k, v in sorted(dict(settings).items()) if k not in NEUTRAL_SETTINGS}
-    if kept.get("mean_change_tol") == 0:  # the rule off: the key of the levels made before it existed
-        del kept["mean_change_tol"]
+    from fem.optim.optimize import comparable_settings
+
+    kept = comparable_settings({k: v for k, v in sorted(dict(settings).items()) if k not in NEUTRAL_SETTINGS})
     return {"scene_content_sha256": hashlib.sha256(blob).hexdigest(), "settings": kept}
 
 

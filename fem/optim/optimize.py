@@ -245,15 +245,24 @@ class Design:
     already_finished: bool = False
 
 
+#: Settings added after runs were recorded, with the value those runs ran under: a record that lacks such a key
+#: is the same run as one that holds it at this value (checkpoints, run folders, the surrogate's level keys).
+SETTINGS_ADDED = {"mean_change_tol": 0.0}
+
+
+def comparable_settings(settings: dict) -> dict:
+    """``settings`` (a dict) without the keys that sit at the value older records ran under (:data:`SETTINGS_ADDED`),
+    so that it compares equal with such a record."""
+    return {k: v for k, v in settings.items() if not (k in SETTINGS_ADDED and v == SETTINGS_ADDED[k])}
+
+
 def run_fingerprint(scene: Scene, settings: Settings, x0: np.ndarray) -> str:
     """What a checkpoint must match to be resumed: scene, settings and start, but not the iteration cap.
 
     ``max_iter`` only decides when the loop stops, so a run that reached its cap continues with a
     larger one (:meth:`_Loop.load`) to the design an uninterrupted run with that cap ends with.
     """
-    fields = {k: v for k, v in settings.as_dict().items() if k != "max_iter"}
-    if fields["mean_change_tol"] == 0:  # the rule off, as in the runs written before it existed: their fingerprint
-        del fields["mean_change_tol"]
+    fields = comparable_settings({k: v for k, v in settings.as_dict().items() if k != "max_iter"})
     blob = json.dumps({"scene": scene.raw, "settings": fields}, sort_keys=True, default=str)
     h = hashlib.sha256(blob.encode())
     h.update(np.ascontiguousarray(x0).tobytes())

@@ -316,11 +316,13 @@ class RunFolder:
         new = json.loads(json.dumps(new))
         diffs: list[tuple[str, Any, Any]] = []
         if recorded is not None:
+            from fem.optim.optimize import comparable_settings
+
             old = {k: recorded.get(k, "<absent>") for k in ("scene", "settings")}
-            _differences(old, {"scene": new["scene"], "settings": new["settings"]}, "", diffs)
-            diffs = [d for d in diffs if d[0] != "settings.max_iter"  # a larger cap continues the run
-                     # a run recorded before the mean-change rule existed ran with it off
-                     and not (d[0] == "settings.mean_change_tol" and d[1] == "<absent>" and d[2] == 0)]
+            if isinstance(old["settings"], dict):
+                old["settings"] = comparable_settings(old["settings"])
+            _differences(old, {"scene": new["scene"], "settings": comparable_settings(new["settings"])}, "", diffs)
+            diffs = [d for d in diffs if d[0] != "settings.max_iter"]  # a larger cap continues the run
             if x_init is not None and isinstance(recorded.get("initial_design"), dict):
                 if recorded["initial_design"].get("sha256") != new["initial_design"]["sha256"]:
                     diffs.append(("initial_design", "the recorded start", "another start (--init)"))
