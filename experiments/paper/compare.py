@@ -34,6 +34,7 @@ ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
 
 from experiments.bench.machine import emit, repo_relative  # noqa: E402
+from loop.baseline.plots import SUCCESS  # noqa: E402
 
 #: The paper's Table 1 (Pinskier et al. 2024): design, cost, SE (mJ), D (mm), EL (W); designs 0, 6, 7, 11, 15 and
 #: 16 "failed to converge and returned the initial topology".
@@ -46,7 +47,6 @@ PAPER_TABLE_1 = [
 PAPER_RETURNED_INITIAL = (0, 6, 7, 11, 15, 16)
 SETS = ("unpen", "lin", "exp_n1", "exp_n2", "exp_n4")
 READINGS = {"defaults": "", "paper reading": "paper-reading"}
-SUCCESS = ("converged", "max_iter", "stalled")
 
 
 def paper_rows() -> list[dict]:
@@ -56,33 +56,29 @@ def paper_rows() -> list[dict]:
 
 
 def reanalysed_row(set_dir: Path, d: int, row: dict, model, settings, cfg) -> dict:
-    """Row ``row`` of ``table.csv`` with the paper's terms from a fresh analysis of its committed design."""
-    from fem.output.run_folder import RETURNED_INITIAL_BELOW, topology_change
-    from fem.physics.costs import paper_cost
+    """Row ``row`` of ``table.csv`` with the paper's terms from a fresh analysis of its committed design (the
+    first iterate in the paper's range only as its run recorded it: the history is not committed)."""
+    from fem.output.run_folder import design_paper_terms
     from loop.baseline.run import initial_variables
 
     with np.load(set_dir / f"design_{d:02d}" / "design.npz") as data:
-        x = model.check_design(np.asarray(data["x"], dtype=float), "design")
-    ev = model.evaluate(x, gradients=())
-    x0 = model.check_design(initial_variables(cfg, model.scene, d)[0], "start")
-    change = topology_change(x0[0], x[0])
-    closing = model.scene.output.closing_sign * ev.output_displacement_mm
-    se = ev.structural_strain_energy_mJ
+        x = np.asarray(data["x"], dtype=float)
+    ev = model.evaluate(model.check_design(x, "design"), gradients=())
+    terms = design_paper_terms(model, ev, settings.cost, settings.n, row["status"], x,
+                               initial_variables(cfg, model.scene, d)[0])
     recorded = json.loads((set_dir / f"design_{d:02d}" / "result.json").read_text()).get("paper") or {}
     first = recorded.get("first_in_paper_range") or {}
-    return {"design": d, "status": row["status"],
+    return {"design": d, "status": row["status"], "returned_initial": terms["returned_initial_topology"],
+            "topology_change": terms["topology_change"], "cost": float(row["cost"]) if row["cost"] else None,
+            "paper_cost": terms["cost"], "SE_struct_mJ": ev.structural_strain_energy_mJ,
+            "spring_mJ": ev.spring_energy_mJ, "D_mm": ev.output_displacement_mm, "EL_W": ev.energy_loss_W,
+            "D_over_SE": terms["D_over_SE_mm_per_mJ"], "sealed": row["sealed"] == "True",
+            "iterations": int(row["iterations"]) if row["iterations"] else None, "source": "re-analysed design.npz",
             "first_paper_iteration": first.get("iteration"), "first_paper_SE_mJ": first.get("SE_mJ"),
-            "first_paper_D_mm": first.get("D_mm"),
-            "returned_initial": bool(change < RETURNED_INITIAL_BELOW or row["status"] == "failed"),
-            "topology_change": change, "cost": float(row["cost"]) if row["cost"] else None,
-            "paper_cost": paper_cost(settings.cost, settings.n, closing, se, ev.energy_loss_W),
-            "SE_struct_mJ": se, "spring_mJ": ev.spring_energy_mJ, "D_mm": ev.output_displacement_mm,
-            "EL_W": ev.energy_loss_W, "D_over_SE": abs(ev.output_displacement_mm) / se,
-            "sealed": row["sealed"] == "True", "iterations": int(row["iterations"]) if row["iterations"] else None,
-            "source": "re-analysed design.npz"}
+            "first_paper_D_mm": first.get("D_mm")}
 
 
-def table_row(row: dict, kind: str, n: float) -> dict:
+def table_row(row: dict, kind: str, n: float, closing_sign: float) -> dict:
     """A row from ``table.csv`` alone: the paper's columns where the set recorded them, else from SE with spring."""
     from fem.physics.costs import paper_cost
     from fem.physics.darcy import ENERGY_LOSS_W_PER_MODEL_UNIT
@@ -101,7 +97,8 @@ def table_row(row: dict, kind: str, n: float) -> dict:
             "returned_initial": None if returned in (None, "") else returned == "True",
             "topology_change": num("topology_change"), "cost": num("cost"),
             "paper_cost": num("paper_cost") if row.get("paper_cost") not in (None, "") else
-            paper_cost(kind, n, -d, se, el_w), "SE_struct_mJ": se, "spring_mJ": num("spring_mJ"), "D_mm": d,
+            paper_cost(kind, n, closing_sign * d, se, el_w), "SE_struct_mJ": se, "spring_mJ": num("spring_mJ"),
+            "D_mm": d,
             "EL_W": el_w, "D_over_SE": abs(d) / se, "sealed": row["sealed"] == "True",
             "iterations": int(row["iterations"]) if row.get("iterations") else None, "source": source,
             "first_paper_iteration": int(num("first_paper_iteration")) if num("first_paper_iteration") is not None
@@ -123,14 +120,13 @@ def set_rows(set_dir: Path, designs: list[int]) -> tuple[list[dict], dict]:
     with (set_dir / "table.csv").open(newline="") as fh:
         rows = [r for r in csv.DictReader(fh) if int(r["design"]) in designs]
     has_designs = all((set_dir / f"design_{int(r['design']):02d}" / "design.npz").is_file() for r in rows)
-    out = []
+    scene = set_scene(ROOT / config["scene"])
     if has_designs and rows:
-        cfg = load_config(ROOT / config["source"], level=config["level"])
-        cfg = replace(cfg, init=config["init"])
-        model = Model(set_scene(ROOT / config["scene"]))
+        cfg = replace(load_config(ROOT / config["source"], level=config["level"]), init=config["init"])
+        model = Model(scene)
         out = [reanalysed_row(set_dir, int(r["design"]), r, model, settings, cfg) for r in rows]
     else:
-        out = [table_row(r, settings.cost, settings.n) for r in rows]
+        out = [table_row(r, settings.cost, settings.n, scene.output.closing_sign) for r in rows]
     about = {"set": config["name"], "label": config["label"], "level": config["level"], "scene": config["scene"],
              "cost": settings.cost, "n": settings.n, "designs": len(out), "committed_designs": has_designs,
              "provenance": "set.json" if record else None}

@@ -188,26 +188,32 @@ def topology_change(start: np.ndarray, end: np.ndarray) -> float:
 
 
 def paper_terms(model: Model, design, x_init: np.ndarray) -> dict:
-    """The design in the paper's terms: its cost (:func:`fem.physics.costs.paper_cost`), ``|D| / SE`` of the
-    structure alone, the share of elements whose topology (``x_1 > 0.5``) changed from the start, whether it
-    "returned the initial topology" in the paper's sense (:func:`topology_change`, :data:`RETURNED_INITIAL_BELOW`),
-    and the first iterate
-    whose ``|D| / SE`` lies in the paper's range (Table 1) with its SE and D (None when none did)."""
-    ev, scene = design.evaluation, model.scene
-    # grid-shaped or flat: both flat, x fastest
-    change = topology_change(model.check_design(x_init, "initial design")[0], model.check_design(design.x)[0])
+    """A finished run's design in the paper's terms (:func:`design_paper_terms` of its final analysis, cost kind,
+    status, start and history)."""
+    return design_paper_terms(model, design.evaluation, design.cost.kind, design.cost.n, design.status, design.x,
+                              x_init, design.history)
+
+
+def design_paper_terms(model: Model, ev, kind: str, n: float, status: str, x: np.ndarray, x_init: np.ndarray,
+                       history: list[dict] = ()) -> dict:
+    """A design in the paper's terms: its cost (:func:`fem.physics.costs.paper_cost` of the cost ``kind`` and
+    exponent ``n``), ``|D| / SE`` of the structure alone, its topology change from the start ``x_init``
+    (:func:`topology_change`; both grid-shaped or flat), whether it "returned the initial topology" in the paper's
+    sense (:data:`RETURNED_INITIAL_BELOW`, or ``status`` failed), and the first row of ``history`` whose
+    ``|D| / SE`` lies in the paper's range (Table 1), with its SE and D (None when none did)."""
+    scene = model.scene
+    change = topology_change(model.check_design(x_init, "initial design")[0], model.check_design(x)[0])
     out: dict[str, Any] = {"cost": None, "D_over_SE_mm_per_mJ": None, "topology_change": change,
-                           "returned_initial_topology": bool(change < RETURNED_INITIAL_BELOW
-                                                             or design.status == "failed"),
+                           "returned_initial_topology": bool(change < RETURNED_INITIAL_BELOW or status == "failed"),
                            "first_in_paper_range": None}
     if scene.output is None:
         return out
     closing = scene.output.closing_sign * ev.output_displacement_mm
     se = ev.structural_strain_energy_mJ
-    out["cost"] = paper_cost(design.cost.kind, design.cost.n, closing, se, ev.energy_loss_W)
+    out["cost"] = paper_cost(kind, n, closing, se, ev.energy_loss_W)
     out["D_over_SE_mm_per_mJ"] = abs(ev.output_displacement_mm) / se if se > 0 else None
     lo, hi = PAPER_D_OVER_SE
-    for row in design.history:
+    for row in history:
         se_row = row.get("SE_struct")
         if se_row and se_row > 0 and lo <= abs(row["D"]) / se_row <= hi:
             out["first_in_paper_range"] = {"iteration": row["iteration"], "SE_mJ": se_row, "D_mm": row["D"],

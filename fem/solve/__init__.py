@@ -28,10 +28,10 @@ Backends
     float32 cycle's slight asymmetry).
 ``'auto'``
     ``'mg'`` for systems of at least :data:`AUTO_MG_DOFS` free dofs, ``'direct'`` below, each with its
-    defaults (no options): measured on the paper mesh (101,634 elastic dofs), a run's grey phase took 2.1x
-    and its crisp phase 1.7x less time with ``'mg'`` than with ``'direct'``, to the same cost
-    (``experiments/bench/optimize.json``); at 4 mm (13,182 dofs) ``'mg'`` would be its coarsest level
-    alone, a factor and CG.
+    defaults (no options): measured on the paper mesh (101,634 elastic dofs), a run's grey phase took 2.0x
+    and its crisp phase 1.6x less time with ``'mg'`` than with ``'direct'``, to the same cost
+    (``experiments/bench/optimize.json``, the third of three runs; the others in docs/results.md); at 4 mm
+    (13,182 dofs) ``'mg'`` would be its coarsest level alone, a factor and CG.
 """
 
 from __future__ import annotations

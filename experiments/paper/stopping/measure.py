@@ -58,10 +58,11 @@ GAP_LIMIT = 0.01
 
 def material_map(x: np.ndarray) -> np.ndarray:
     """The thresholded material of each element: 0 void, k the k-th material of the cascade (0.5 thresholds)."""
-    solid = x[0] > 0.5
-    out = solid.astype(int)
-    for k in range(1, x.shape[0]):
-        out = np.where(solid & np.all(x[1:k + 1] > 0.5, axis=0), k + 1, out)
+    from fem.cad.voxels import material_occupancy
+
+    out = np.zeros(x.shape[1:], dtype=int)
+    for k, occupied in enumerate(material_occupancy(list(x), 0.5), start=1):
+        out[occupied] = k
     return out
 
 
