@@ -23,15 +23,18 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
-import platform
 import resource
 import statistics
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from experiments.bench.machine import machine  # noqa: E402
 
 
 def crisp_design(scene) -> np.ndarray:
@@ -105,8 +108,8 @@ def main() -> None:
         }
     out = {
         "benchmark": "analysis with gradients of SE and D after a small design change",
-        "scene": Path(args.scene).name, "repeats": args.repeats, "machine": platform.machine(),
-        "cpus": mp.cpu_count(), "targets": {"fast_median_s": 3.0, "speedup": 3.0, "peak_rss_MB": 2048},
+        "scene": Path(args.scene).name, "repeats": args.repeats, "machine": machine(),
+        "targets": {"fast_median_s": 3.0, "speedup": 3.0, "peak_rss_MB": 2048},
         "summary": summary, "runs": results,
     }
     print(json.dumps(out, indent=2))

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import resource
 import sys
 import tempfile
@@ -26,6 +25,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
+
+from experiments.bench.machine import machine  # noqa: E402
 
 
 def main() -> None:
@@ -74,7 +75,7 @@ def main() -> None:
         "best_pose_force_N": {o: round(max(v[0] for k, v in rep.pose_force_N.items() if k.startswith(o)), 4)
                               for o in ("sphere", "cube", "coin")},
         "failed_fraction": round(float(np.mean([r["failed"] for r in rows])), 4),
-        "machine": platform.machine(), "python": platform.python_version(),
+        "machine": machine(),
         "peak_rss_MB": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
         "config": cfg.as_dict(),
     }

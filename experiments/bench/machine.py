@@ -5,7 +5,10 @@ from __future__ import annotations
 import json
 import os
 import platform
+import subprocess
 from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def cpu_model() -> str:
@@ -18,13 +21,28 @@ def cpu_model() -> str:
     return platform.processor() or "unknown CPU"
 
 
+def git_commit() -> str:
+    """The repository's commit (short hash, ``-dirty`` when tracked files differ from it), or ``"unknown"``
+    outside a git checkout: a committed result names the code that produced it."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              timeout=30, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, timeout=30, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return f"{head}-dirty" if dirty else head
+
+
 def machine() -> dict:
-    """CPU model and the cores this process may use."""
+    """What a timing depends on: the CPU model, the cores this process may use, the 1-minute load average when
+    it was recorded (a timing is only as good as the machine was quiet), Python, and the code's commit."""
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux
         cores = os.cpu_count() or 1
-    return {"cpu": cpu_model(), "cores": cores}
+    return {"cpu": cpu_model(), "cores": cores, "load_average_1min": round(os.getloadavg()[0], 2),
+            "python": platform.python_version(), "commit": git_commit()}
 
 
 def emit(result: dict, path: str | None) -> None:
@@ -40,6 +58,5 @@ def emit(result: dict, path: str | None) -> None:
 def repo_relative(path: str | Path) -> str:
     """``path`` relative to the repository when inside it, else its name (committed results name no machine's
     paths)."""
-    root = Path(__file__).resolve().parents[2]
     p = Path(path).resolve()
-    return str(p.relative_to(root)) if p.is_relative_to(root) else p.name
+    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else p.name

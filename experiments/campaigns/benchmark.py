@@ -31,6 +31,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
+sys.path.insert(0, str(ROOT))
 CONFIGS = {"closed": HERE / "bench_closed_closing.toml", "open": HERE / "bench_open.toml"}
 TARGET_RATIO = 1.25
 #: A tested design "holds" the sphere when its mean retention force exceeds this (N).
@@ -144,13 +145,13 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
     ratios = [r["ratio"] for r in rows if r["ratio"] is not None]
     median = statistics.median(ratios) if ratios else None
-    import subprocess
+    from experiments.bench.machine import cpu_model, git_commit
 
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=ROOT).stdout.strip()
+    commit = git_commit()
     given = sys.argv[1:] if argv is None else argv
     summary = {"command": " ".join(["python experiments/campaigns/benchmark.py", *given]),
-               "commit": commit, "wall_seconds": time.perf_counter() - t0, "target_ratio": TARGET_RATIO,
+               "commit": commit, "cpu": cpu_model(), "wall_seconds": time.perf_counter() - t0,
+               "target_ratio": TARGET_RATIO,
                "median_ratio": median, "target_met": median is not None and median >= TARGET_RATIO,
                "seeds": rows, "runs": runs}
     from fem.output.io import atomic_write_json, atomic_write_text

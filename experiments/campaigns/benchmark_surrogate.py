@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -190,11 +189,9 @@ def main(argv: list[str] | None = None) -> int:
             (report / r["campaign"] / "rounds.json").write_text((folder / "rounds.json").read_text())
     d, b, a = (arms[x]["best_force_N"] for x in ("d", "b", "a"))
     ratio_db, ratio_da = ratio_summary(d, b), ratio_summary(d, a)
-    from experiments.bench.machine import cpu_model
+    from experiments.bench.machine import cpu_model, git_commit
 
-    cpu = cpu_model()
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=ROOT).stdout.strip()
+    cpu, commit = cpu_model(), git_commit()
     given = sys.argv[1:] if argv is None else argv
     summary = {
         "command": " ".join(["python experiments/campaigns/benchmark_surrogate.py", *given]), "commit": commit,

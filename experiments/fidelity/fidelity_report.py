@@ -6,6 +6,14 @@ from pathlib import Path
 from typing import Any
 
 
+def machine_text(machine: dict | str) -> str:
+    """The machine of a report's metadata in words (older reports recorded a string)."""
+    if isinstance(machine, str):
+        return machine
+    return (f"{machine['cpu']}, {machine['cores']} cores, load {machine['load_average_1min']}, "
+            f"Python {machine['python']}, commit {machine['commit']}")
+
+
 def _f(v: Any, fmt: str = ".3g") -> str:
     if v is None:
         return "-"
@@ -85,7 +93,7 @@ def markdown(meta: dict, setups: dict[str, dict], levels: dict[str, dict], rows:
            f"Command: `{meta['command']}`", "",
            f"{meta['designs']} CPPN starts ({meta['genome_rule']}, set seed {meta['set_seed']}, stride "
            f"{meta['stride']}), cost `{meta['settings'].get('cost', 'lin')}`; every level against **{reference}**. "
-           f"Machine: {meta['machine']}; threads {meta['threads']}. {meta['date']}.", ""]
+           f"Machine: {machine_text(meta['machine'])}; threads {meta['threads']}. {meta['date']}.", ""]
     if meta.get("warning"):
         out += [f"> {meta['warning']}", ""]
     out += ["## Levels", "", "| level | models | grid | elements | dofs | filter (mm) | solver tol | max_iter |",

@@ -36,7 +36,6 @@ import argparse
 import datetime
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -49,6 +48,9 @@ sys.path.insert(0, str(HERE))
 import fidelity_measures as measures  # noqa: E402
 import fidelity_report as report  # noqa: E402
 import fidelity_run as one  # noqa: E402
+
+sys.path.insert(0, str(ROOT))
+from experiments.bench.machine import machine, repo_relative  # noqa: E402
 
 DEFAULT_LEVELS = "2d,4mm,2mm"
 THREAD_VARS = ("MKL_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")
@@ -85,12 +87,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help=f"metrics whose rank correlation decides, from {','.join(measures.RANKED)}")
     p.add_argument("--report-only", action="store_true", help="write the report from the finished runs only")
     return p.parse_args(argv)
-
-
-def repo_relative(path: str) -> str:
-    """``path`` relative to the repository root when it lies inside it (reports hold no path of this machine)."""
-    full = Path(path).resolve()
-    return os.path.relpath(full, ROOT) if full.is_relative_to(ROOT) else str(full)
 
 
 def settings_table(args: argparse.Namespace) -> dict:
@@ -177,7 +173,7 @@ def write_report(args: argparse.Namespace, levels: list[str], reference: str) ->
         "min_rho": args.min_rho, "lab": None if args.no_lab else {
             "object": "sphere", "pose": "centre", "repeats": args.lab_repeats, "seed": args.lab_seed,
             "2d_end_caps": not args.no_end_caps},
-        "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
+        "machine": machine(),
         "threads": {k: os.environ.get(k) for k in THREAD_VARS},
         "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "rss_after_imports_MB": min(rss) if rss else None,

@@ -357,6 +357,7 @@ def test_bench_analysis(smoke):
         s = out["summary"][design]
         assert finite(s["fast_median_s"], s["naive_median_s"], s["speedup"], s["fast_peak_rss_MB"])
         assert s["same_result_rel"] < 1e-8  # the fast path and the naive one analyse the same design alike
+    assert out["machine"]["cpu"] and out["machine"]["commit"]
 
 
 def test_bench_optimize(smoke):
@@ -398,6 +399,7 @@ def test_bench_lab(smoke):
     out = printed_json(proc)
     assert out["scene"] == "tiny.toml" and out["n_elements"] == 240
     assert out["rows"] == 1240 and out["poses_solved"] > 0  # 3 objects x 41 poses x 10 repeats + durability
+    assert out["machine"]["cpu"] and out["machine"]["commit"]
     assert set(out["centre_force_N"]) == set(out["best_pose_force_N"]) == {"sphere", "cube", "coin"}
     assert finite(out["seconds"], *out["centre_force_N"].values()) and 0.0 <= out["failed_fraction"] <= 1.0
 
@@ -460,6 +462,7 @@ def test_fidelity_study(smoke):
     assert report["recommendation"]["level"] in ("2d", "4mm")
     for level in ("2d", "4mm"):
         assert json.loads((tmp / "runs" / level / "seed_00" / "result.json").read_text())["iterations"] == 1
+    assert report["meta"]["machine"]["cpu"] and report["meta"]["machine"]["commit"]
     assert (tmp / "report" / "report.md").read_text().strip()
 
 
@@ -471,7 +474,7 @@ def test_surrogate_bench_response(smoke):
     timings = out["synthetic_in_process_s"]
     assert out["predict_designs"] == 6 and timings["without_predictions"] == timings["with_predictions"] == 6 * 3
     assert all(finite(v) for k, v in timings.items() if "_workers_" in k) and len(timings) == 6
-    assert out["real_designs"] is None
+    assert out["real_designs"] is None and out["cpu"] and out["commit"]
 
 
 def test_surrogate_bench_train(smoke):
@@ -481,6 +484,7 @@ def test_surrogate_bench_train(smoke):
     assert out["designs"] == 4 and out["predict_designs"] == 3 and out["n_predictions"] == out["predict_rows"] == 9
     assert out["members"] == len(out["epochs_per_member"]) and out["prediction_std_positive"] is True
     assert finite(out["fit_s"], out["predict_in_memory_s"], out["predict_from_run_folders_s"])
+    assert out["cpu"] and out["commit"] and out["code_version"]
 
 
 def test_surrogate_ceilings(smoke):
