@@ -96,5 +96,9 @@ def import_logs(paths: CampaignPaths, logs: Sequence[Path]) -> dict:
     if not logs:
         raise LoopError("no log files to import")
     report = LogStore(paths.store).import_files(list(logs), DesignArchive(paths.designs).ids())
-    return {"files": [f.path for f in report.files], "added": report.added, "quarantined": report.quarantined,
-            "quarantine_file": report.quarantine_file, "statuses": [f.status for f in report.files]}
+    quarantine = None if report.quarantine_file is None else paths.relative(report.quarantine_file)
+    # paths relative to the campaign folder, as the round's other records keep them: a campaign folder that is
+    # moved or committed names no folder of the machine it ran on
+    return {"files": [paths.relative(f.path) for f in report.files], "added": report.added,
+            "quarantined": report.quarantined, "quarantine_file": quarantine,
+            "statuses": [f.status for f in report.files]}

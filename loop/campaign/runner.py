@@ -304,7 +304,8 @@ class Campaign:
         logs = [self.paths.root / p for p in rec.get("logs") or []]
         report = import_logs(self.paths, logs) if logs else {"added": 0, "quarantined": 0}
         if report.get("quarantined"):
-            self.say(f"  round {k}: {report['quarantined']} log row(s) quarantined -> {report['quarantine_file']}")
+            self.say(f"  round {k}: {report['quarantined']} log row(s) quarantined -> "
+                     f"{self.paths.root / report['quarantine_file']}")
         measured = measured_values(self.paths.store, self.objectives, self.cfg.lab.durability_cycles,
                                    rec.get("batch") or [])
         first = self.objectives[0].name

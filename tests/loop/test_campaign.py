@@ -76,6 +76,18 @@ def test_a_two_round_campaign_finishes_with_its_designs_tested(campaign):
     assert "skipped" in rounds[0]["surrogate"] and rounds[1]["surrogate"]["version"] == "v1"
 
 
+def test_the_round_records_name_files_relative_to_the_campaign_folder(campaign):
+    """``rounds.json`` names no folder of the machine: a campaign folder can be moved or committed as it is."""
+    cfg, _, _ = campaign
+    paths = CampaignPaths(cfg.campaign_dir)
+    rounds = paths.read_rounds()
+    for r in rounds:
+        assert r["import"]["files"] == r["logs"] and len(r["logs"]) == 1
+        assert all(not Path(p).is_absolute() and (paths.root / p).is_file() for p in r["import"]["files"])
+    text = (cfg.campaign_dir / "rounds.json").read_text()
+    assert str(cfg.campaign_dir.resolve()) not in text and str(cfg.campaign_dir) not in text
+
+
 def test_every_trial_keeps_its_genome_fidelity_run_folder_and_scores(campaign):
     cfg, _, _ = campaign
     trials = _asked(_study(cfg, 1)) + _asked(_study(cfg, 2))
