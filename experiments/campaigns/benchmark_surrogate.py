@@ -83,6 +83,25 @@ def campaign_extras(campaign_dir: Path) -> dict:
     return {"mto_iterations": iterations, "rounds": per_round}
 
 
+def copy_rounds(campaign_dir: Path, dest: Path) -> None:
+    """Copy a campaign's ``rounds.json`` to ``dest`` with every path inside the campaign folder made relative to
+    it (campaigns of code before the round records were made relative named their log files by absolute path)."""
+    roots = {f"{campaign_dir.absolute()}/", f"{campaign_dir.resolve()}/"}  # as named, and through any link
+
+    def relative(value):
+        if isinstance(value, str):
+            root = next((r for r in roots if value.startswith(r)), "")
+            return value[len(root):]
+        if isinstance(value, list):
+            return [relative(v) for v in value]
+        if isinstance(value, dict):
+            return {k: relative(v) for k, v in value.items()}
+        return value
+
+    rounds = relative(json.loads((campaign_dir / "rounds.json").read_text()))
+    dest.write_text(json.dumps(rounds, indent=2) + "\n")
+
+
 def ratio_summary(top: list[float | None], bottom: list[float | None], seed: int = 0) -> dict:
     """Median and geometric mean of per-seed ratios, and a bootstrap 90 % interval of the geometric mean."""
     ratios = [t / b for t, b in zip(top, bottom, strict=True) if t is not None and b is not None and b > 0 and t > 0]
@@ -186,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
             arms[arm]["mto_iterations"].append(extras["mto_iterations"])
             arms[arm]["rounds"].append(extras["rounds"])
             (report / r["campaign"]).mkdir(exist_ok=True)
-            (report / r["campaign"] / "rounds.json").write_text((folder / "rounds.json").read_text())
+            copy_rounds(folder, report / r["campaign"] / "rounds.json")
     d, b, a = (arms[x]["best_force_N"] for x in ("d", "b", "a"))
     ratio_db, ratio_da = ratio_summary(d, b), ratio_summary(d, a)
     from experiments.bench.machine import cpu_model, git_commit

@@ -564,3 +564,21 @@ def test_campaign_benchmark_surrogate(smoke):
     assert 0 <= result["wins_d_over_b"] <= 2
     assert (tmp / "report" / "benchmark.md").is_file() and (tmp / "report" / "best_so_far.png").read_bytes()[:8] == PNG
     assert len(list((tmp / "report").glob("*/rounds.json"))) == 8
+    assert not any(str(tmp) in p.read_text() for p in (tmp / "report").glob("*/rounds.json"))
+
+
+def test_the_benchmark_copies_round_records_with_paths_relative_to_their_campaign(tmp_path):
+    """Round records written before they named files relative to the campaign folder are copied as if they had."""
+    from experiments.campaigns.benchmark_surrogate import copy_rounds
+
+    folder = tmp_path / "runs" / "sb-open-s1"
+    folder.mkdir(parents=True)
+    record = {"rounds": [{"logs": ["lab/r01.log.parquet"], "plan": "lab/r01-plan.csv",
+                          "import": {"files": [f"{folder}/lab/r01.log.parquet"], "added": 3,
+                                     "quarantine_file": f"{folder}/store/quarantine.csv", "other": "/elsewhere/x"}}]}
+    (folder / "rounds.json").write_text(json.dumps(record))
+    copy_rounds(folder, tmp_path / "copy.json")
+    (copied,) = json.loads((tmp_path / "copy.json").read_text())["rounds"]
+    assert copied["import"] == {"files": ["lab/r01.log.parquet"], "added": 3,
+                                "quarantine_file": "store/quarantine.csv", "other": "/elsewhere/x"}
+    assert copied["logs"] == ["lab/r01.log.parquet"] and copied["plan"] == "lab/r01-plan.csv"
