@@ -29,6 +29,10 @@ Writes ``benchmark_surrogate.json`` (keys ``seeds``, ``arms``, ``ratio_d_over_b`
 ``wins_d_over_b``, ``rank_correlations``, ``runs``) beside this script, and to ``--report`` the report
 (``benchmark.md``), the figure (``best_so_far.png``: best force so far per lab round, median and range over
 seeds per arm) and each campaign's ``rounds.json``.
+
+``--from-json RESULT`` writes the report, the figure and the campaigns' ``rounds.json`` (from ``--out``) again from
+a finished result file (a report of newer code on the same measurements; the file keeps the run's ``commit`` and
+gains ``report_commit``).
 """
 
 from __future__ import annotations
@@ -115,6 +119,35 @@ def ratio_summary(top: list[float | None], bottom: list[float | None], seed: int
             "ci90": [float(np.percentile(boots, 5)), float(np.percentile(boots, 95))], "seeds_used": len(ratios)}
 
 
+def rank_correlations(arms: dict) -> dict:
+    """Per arm and lab round, over the seeds: how often the surrogate scored the round, and the median Spearman
+    correlations with the measured force of the surrogate's out-of-fold predictions and of the prior, on every
+    design tested up to and including that round (what the gate weighs for the next round), and the median seconds
+    of the update."""
+
+    def median(values):
+        values = [v for v in values if v is not None]
+        return float(statistics.median(values)) if values else None
+
+    out: dict[str, list[dict]] = {}
+    for arm, data in arms.items():
+        per_seed = data["rounds"]
+        n_rounds = max((len(r) for r in per_seed), default=0)
+        rows = []
+        for k in range(n_rounds):
+            at_k = [r[k] for r in per_seed if len(r) > k]
+            rows.append({"round": k + 1, "seeds": len(at_k),
+                         "surrogate_scored": sum(r["scorer"] == "surrogate" for r in at_k),
+                         "surrogate_spearman_median": median(r["surrogate_spearman"] for r in at_k),
+                         "prior_spearman_median": median(r["prior_spearman"] for r in at_k),
+                         "surrogate_not_worse": sum(r["surrogate_spearman"] is not None and r["prior_spearman"]
+                                                    is not None and r["surrogate_spearman"] >= r["prior_spearman"]
+                                                    for r in at_k),
+                         "update_seconds_median": median(r["update_seconds"] for r in at_k)})
+        out[arm] = rows
+    return out
+
+
 def plot(runs: dict, seeds: list[int], path: Path) -> None:
     import matplotlib
 
@@ -164,10 +197,43 @@ def markdown(summary: dict) -> str:
         ci = "-" if r["ci90"] is None else f"[{r['ci90'][0]:.2f}, {r['ci90'][1]:.2f}]"
         lines.append(f"\n{label}: median {_fmt(r['median'])}, geometric mean {_fmt(r['geomean'])}, bootstrap "
                      f"90 % interval {ci} over {r['seeds_used']} seeds.")
+    ranks = summary.get("rank_correlations") or rank_correlations(arms)
+    lines += ["", "Rank correlations with the measured force, on every design tested up to the round (medians over "
+              "seeds; the gate of arm (d) weighs them for the next round), and who scored the round:", "",
+              "| arm | round | surrogate scored (seeds) | Spearman surrogate | Spearman prior | surrogate not worse "
+              "(seeds) | update (s) |", "|---|---|---|---|---|---|---|"]
+    for arm in ("c", "d"):
+        for row in ranks.get(arm, []):
+            lines.append(f"| ({arm}) {ARMS[arm]} | {row['round']} | {row['surrogate_scored']} of {row['seeds']} | "
+                         f"{_fmt(row['surrogate_spearman_median'])} | {_fmt(row['prior_spearman_median'])} | "
+                         f"{row['surrogate_not_worse']} of {row['seeds']} | {_fmt(row['update_seconds_median'])} |")
     lines += [f"\n(d) beats (b) on {summary['wins_d_over_b']} of {len(seeds)} seeds.", "",
-              "Targets: " + ", ".join(f"{k} {'met' if v else 'not met'}" for k, v in summary["targets_met"].items()),
+              "Targets: " + ", ".join(f"{k} {'met' if summary['targets_met'][k] else 'not met'}" for k in TARGETS),
               "", "![best so far per round](best_so_far.png)", ""]
     return "\n".join(lines)
+
+
+def report_from_json(result: Path, report: Path, campaigns: Path) -> int:
+    """The report and figure of a finished benchmark from its result file, with the derived keys added to it, and
+    the ``rounds.json`` of each of its campaigns found under ``campaigns``."""
+    from experiments.bench.machine import git_commit
+    from fem.output.io import atomic_write_json, atomic_write_text
+
+    summary = json.loads(result.read_text())
+    summary["rank_correlations"] = rank_correlations(summary["arms"])
+    summary["report_commit"] = git_commit()
+    runs = {(r["loop"], r["seed"]): r for r in summary["runs"]}
+    report.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(result, summary)
+    atomic_write_text(report / "benchmark.md", markdown(summary))
+    plot(runs, summary["seeds"], report / "best_so_far.png")
+    for r in summary["runs"]:
+        if (campaigns / r["campaign"] / "rounds.json").is_file():
+            (report / r["campaign"]).mkdir(exist_ok=True)
+            copy_rounds(campaigns / r["campaign"], report / r["campaign"] / "rounds.json")
+    print(json.dumps({k: summary[k] for k in ("ratio_d_over_b", "ratio_d_over_a", "wins_d_over_b", "targets_met")},
+                     indent=2))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -180,7 +246,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--result", default=str(RESULT), help="the JSON result file")
     for arm in ARMS:
         parser.add_argument(f"--{arm}", default=str(CONFIGS[arm]), help=f"config of arm ({arm}), {ARMS[arm]}")
+    parser.add_argument("--from-json", metavar="RESULT",
+                        help="write the report and the figure from a finished result file (runs nothing); adds "
+                             "what it derives (rank_correlations) and the report's commit to the file")
     args = parser.parse_args(argv)
+    if args.from_json:
+        return report_from_json(Path(args.from_json), Path(args.report), Path(args.out))
     seeds = parse_seeds(args.seeds)
     configs = {arm: getattr(args, arm) for arm in ARMS}
     jobs = [(arm, s) for s in seeds for arm in ARMS]
@@ -216,6 +287,7 @@ def main(argv: list[str] | None = None) -> int:
         "command": " ".join(["python experiments/campaigns/benchmark_surrogate.py", *given]), "commit": commit,
         "cpu": cpu, "wall_seconds": time.perf_counter() - t0, "seeds": seeds, "arms": arms,
         "ratio_d_over_b": ratio_db, "ratio_d_over_a": ratio_da,
+        "rank_correlations": rank_correlations(arms),
         "wins_d_over_b": sum(1 for x, y in zip(d, b, strict=True) if x is not None and (y is None or x > y)),
         "targets": TARGETS,
         "targets_met": {

@@ -565,6 +565,19 @@ def test_campaign_benchmark_surrogate(smoke):
     assert (tmp / "report" / "benchmark.md").is_file() and (tmp / "report" / "best_so_far.png").read_bytes()[:8] == PNG
     assert len(list((tmp / "report").glob("*/rounds.json"))) == 8
     assert not any(str(tmp) in p.read_text() for p in (tmp / "report").glob("*/rounds.json"))
+    ranks = result["rank_correlations"]
+    assert set(ranks) == {"a", "b", "c", "d"}
+    assert all(len(rows) == 1 and rows[0]["seeds"] == 2 for rows in ranks.values())  # one round, two seeds
+    assert all(row["surrogate_scored"] == 0 for arm in ("a", "b") for row in ranks[arm])
+    assert "Rank correlations with the measured force" in (tmp / "report" / "benchmark.md").read_text()
+    # the report again from the result file: the same ranks, the rounds copied, the run's commit kept
+    again = run("campaigns/benchmark_surrogate.py", "--from-json", tmp / "result.json", "--report", tmp / "again",
+                "--out", tmp / "runs")
+    assert printed_json(again) == printed
+    rebuilt = json.loads((tmp / "result.json").read_text())
+    assert rebuilt["rank_correlations"] == ranks and rebuilt["commit"] == result["commit"] and rebuilt["report_commit"]
+    assert (tmp / "again" / "benchmark.md").read_text() == (tmp / "report" / "benchmark.md").read_text()
+    assert len(list((tmp / "again").glob("*/rounds.json"))) == 8
 
 
 def test_the_benchmark_copies_round_records_with_paths_relative_to_their_campaign(tmp_path):
