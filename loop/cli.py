@@ -45,13 +45,16 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     x = scene.uniform_design() if args.design is None else load_design_file(args.design, scene.n_materials)
     ev = model.evaluate(x, gradients=("strain_energy", "output_displacement") if args.gradients else ())
     out = {"scene": scene.name, "n_elements": scene.grid.n_elements, "n_dofs": scene.grid.n_dofs, **ev.summary()}
+    if scene.output is not None:  # positive when the gripper closes, as result.json records it
+        out["closing_displacement_mm"] = scene.output.closing_sign * ev.output_displacement_mm
     if args.json:
         print(json.dumps(json_safe(out), indent=2, allow_nan=False))  # JSON has no NaN: a missing value is null
     else:
         print(f"scene {scene.name}: {scene.grid.n_elements} elements, {scene.grid.n_dofs} dofs")
         print(f"  strain energy SE      {ev.strain_energy_mJ:.6e} mJ (structure {ev.structural_strain_energy_mJ:.6e}, "
               f"output spring {ev.spring_energy_mJ:.6e})")
-        print(f"  output displacement D {ev.output_displacement_mm:.6e} mm")
+        print(f"  output displacement D {ev.output_displacement_mm:.6e} mm"
+              + (f" (closing {out['closing_displacement_mm']:.6e} mm)" if "closing_displacement_mm" in out else ""))
         print(f"  energy loss EL        {ev.energy_loss:.6e} ({ev.energy_loss_W:.6e} W)")
         print("  volume fractions      " + ", ".join(f"{v:.4f}" for v in ev.volume_fractions))
         for s in ev.solves:

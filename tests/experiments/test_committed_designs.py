@@ -172,6 +172,57 @@ def test_every_4mm_table_row_has_its_design_and_result(name):
     assert folders == [f"design_{int(r['design']):02d}" for r in rows]
 
 
+# --- the paper reading at the paper mesh ---------------------------------------------------------------------
+PAPER = EXPERIMENTS / "paper"
+#: The paper reading's committed designs re-analysed: the first look's design 0 and, of every committed 2 mm set of
+#: the reading, one design (the design number is the set's position in READING_SETS: each set a different start).
+READING_SETS = ("unpen", "lin", "exp_n1", "exp_n2", "exp_n4")
+#: Agreement the issue asks of ``gripforge analyze`` against a committed row (the solvers agree to about 1e-8).
+READING_RTOL = 1e-6
+
+
+def _reading_cases() -> list[tuple[Path, int]]:
+    cases = [(PAPER / "reading" / "first-look", 0)]
+    base = PAPER / "results" / "paper-reading" / "2mm"
+    return cases + [(base / name, i) for i, name in enumerate(READING_SETS) if (base / name / "set.json").is_file()]
+
+
+def _analyze(scene: str, npz: Path) -> dict:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "loop.cli", "analyze", scene, "--design", str(npz.relative_to(ROOT)),
+                           "--json"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("set_dir,design", _reading_cases(), ids=lambda v: v.name if isinstance(v, Path) else str(v))
+def test_analyze_reproduces_a_paper_reading_design_and_its_paper_terms(set_dir: Path, design: int):
+    """SE (the structure's: the reading has no spring), D and EL in W of the committed result, to 1e-6, and the
+    paper's cost recomputed from them by hand (``-5 delta / SE + EL[W]``, lin; no EL term, unpen)."""
+    set_info = _json(set_dir / "set.json")
+    assert set_info["scene"] == "experiments/scenes/gripper_paper.toml" and set_info["level"] == "2mm"
+    ddir = set_dir / f"design_{design:02d}"
+    result = _json(ddir / "result.json")
+    analysed = _analyze(set_info["scene"], ddir / "design.npz")
+    assert analysed["converged"] is True and analysed["scene"] == result["scene"]
+    assert analysed["spring_energy_mJ"] == 0.0 and result["spring_energy_mJ"] == 0.0
+    for key in ("strain_energy_mJ", "structural_strain_energy_mJ", "output_displacement_mm",
+                "closing_displacement_mm", "energy_loss_W"):
+        assert analysed[key] == pytest.approx(result[key], rel=READING_RTOL, abs=0), key
+    if (set_dir / "table.csv").is_file():
+        row = _row(set_dir, design)
+        for key, column in (("structural_strain_energy_mJ", "SE_struct_mJ"), ("output_displacement_mm", "D_mm"),
+                            ("energy_loss_W", "EL_W")):
+            assert analysed[key] == pytest.approx(float(row[column]), rel=READING_RTOL, abs=0), key
+    kind = set_info["settings"]["cost"]
+    if kind in ("unpen", "lin"):
+        by_hand = -5.0 * analysed["closing_displacement_mm"] / analysed["structural_strain_energy_mJ"]
+        if kind == "lin":
+            by_hand += analysed["energy_loss_W"] / 1.0
+        assert by_hand == pytest.approx(result["paper"]["cost"], rel=READING_RTOL, abs=0)
+
+
 # --- no absolute paths in committed reports -------------------------------------------------------------------
 #: A path of some machine: a POSIX root folder that holds users' or temporary files, or a Windows drive.
 _MACHINE_PATH = re.compile(r"(?<![\w.~/-])(?:/(?:home|Users|tmp|work|root|mnt|opt|var|usr|private|scratch|data|srv"
