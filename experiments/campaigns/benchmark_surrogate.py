@@ -102,8 +102,10 @@ def copy_rounds(campaign_dir: Path, dest: Path) -> None:
             return {k: relative(v) for k, v in value.items()}
         return value
 
+    from fem.output.io import atomic_write_text
+
     rounds = relative(json.loads((campaign_dir / "rounds.json").read_text()))
-    dest.write_text(json.dumps(rounds, indent=2) + "\n")
+    atomic_write_text(dest, json.dumps(rounds, indent=2) + "\n")
 
 
 def ratio_summary(top: list[float | None], bottom: list[float | None], seed: int = 0) -> dict:
@@ -247,8 +249,9 @@ def main(argv: list[str] | None = None) -> int:
     for arm in ARMS:
         parser.add_argument(f"--{arm}", default=str(CONFIGS[arm]), help=f"config of arm ({arm}), {ARMS[arm]}")
     parser.add_argument("--from-json", metavar="RESULT",
-                        help="write the report and the figure from a finished result file (runs nothing); adds "
-                             "what it derives (rank_correlations) and the report's commit to the file")
+                        help="write the report, the figure and the campaigns' rounds.json (from --out) from a "
+                             "finished result file (runs nothing); adds what it derives (rank_correlations) and the "
+                             "report's commit to the file")
     args = parser.parse_args(argv)
     if args.from_json:
         return report_from_json(Path(args.from_json), Path(args.report), Path(args.out))
