@@ -221,7 +221,15 @@ def report_from_json(result: Path, report: Path, campaigns: Path) -> int:
     from experiments.bench.machine import git_commit
     from fem.output.io import atomic_write_json, atomic_write_text
 
-    summary = json.loads(result.read_text())
+    try:
+        summary = json.loads(result.read_text())
+    except (OSError, ValueError) as exc:
+        raise SystemExit(f"--from-json {result}: cannot read it as JSON ({exc})") from None
+    missing = [k for k in ("seeds", "arms", "runs", "ratio_d_over_b", "ratio_d_over_a", "wins_d_over_b",
+                           "targets_met", "command", "commit", "cpu", "wall_seconds") if k not in summary]
+    if missing:
+        raise SystemExit(f"--from-json {result}: not a result of this benchmark (no {', '.join(missing)}); give the "
+                         "benchmark_surrogate.json a finished run wrote")
     summary["rank_correlations"] = rank_correlations(summary["arms"])
     summary["report_commit"] = git_commit()
     runs = {(r["loop"], r["seed"]): r for r in summary["runs"]}

@@ -595,3 +595,14 @@ def test_the_benchmark_copies_round_records_with_paths_relative_to_their_campaig
     assert copied["import"] == {"files": ["lab/r01.log.parquet"], "added": 3,
                                 "quarantine_file": "store/quarantine.csv", "other": "/elsewhere/x"}
     assert copied["logs"] == ["lab/r01.log.parquet"] and copied["plan"] == "lab/r01-plan.csv"
+
+
+def test_the_benchmark_report_from_a_file_that_is_not_its_result_is_one_clear_error(tmp_path):
+    from experiments.campaigns.benchmark_surrogate import report_from_json
+
+    (tmp_path / "other.json").write_text('{"seeds": [1]}')
+    with pytest.raises(SystemExit, match=r"other.json: not a result of this benchmark \(no arms, runs"):
+        report_from_json(tmp_path / "other.json", tmp_path / "report", tmp_path)
+    with pytest.raises(SystemExit, match="cannot read it as JSON"):
+        report_from_json(tmp_path / "missing.json", tmp_path / "report", tmp_path)
+    assert not (tmp_path / "report").exists()
