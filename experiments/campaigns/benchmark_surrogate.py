@@ -163,6 +163,7 @@ def plot(runs: dict, seeds: list[int], path: Path) -> None:
         x = np.arange(1, curves.shape[1] + 1)
         ax.plot(x, np.nanmedian(curves, axis=0), "-o", label=f"({arm}) {name}: median")
         ax.fill_between(x, np.nanmin(curves, axis=0), np.nanmax(curves, axis=0), alpha=0.15)
+    ax.set_xticks(np.arange(1, curves.shape[1] + 1))
     ax.set_xlabel("lab round (4 tested designs each)")
     ax.set_ylabel("best measured sphere force so far (N)")
     ax.set_title(f"four arms, {len(seeds)} paired seeds (band: range over seeds)")
