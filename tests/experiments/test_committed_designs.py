@@ -73,16 +73,19 @@ def _set_json_of(npz: Path) -> Path:
     return npz.parent.parent / "set.json"
 
 
+def _analyze(scene: str, npz: Path) -> dict:
+    """``gripforge analyze SCENE --design NPZ --json`` from the repository root, one BLAS thread."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "loop.cli", "analyze", scene, "--design", str(npz.relative_to(ROOT)),
+                           "--json"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)
+
+
 @pytest.fixture(scope="module")
 def analysed() -> dict[str, Any]:
     """``gripforge analyze <the set's scene> --design <design.npz> --json`` on the chosen design."""
-    set_info = _json(LIN / "set.json")
-    npz = (LIN / f"design_{DESIGN:02d}" / "design.npz").relative_to(ROOT)
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-m", "loop.cli", "analyze", set_info["scene"], "--design", str(npz),
-                           "--json"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout)
+    return _analyze(_json(LIN / "set.json")["scene"], LIN / f"design_{DESIGN:02d}" / "design.npz")
 
 
 def test_the_chosen_design_is_a_sealed_linear_design():
@@ -185,14 +188,6 @@ def _reading_cases() -> list[tuple[Path, int]]:
     cases = [(PAPER / "reading" / "first-look", 0)]
     base = PAPER / "results" / "paper-reading" / "2mm"
     return cases + [(base / name, i) for i, name in enumerate(READING_SETS) if (base / name / "set.json").is_file()]
-
-
-def _analyze(scene: str, npz: Path) -> dict:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-m", "loop.cli", "analyze", scene, "--design", str(npz.relative_to(ROOT)),
-                           "--json"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout)
 
 
 @pytest.mark.slow
