@@ -14,11 +14,12 @@ level   models                       grid (gripper)      solver tol   max_iter
 ======  ===========================  ==================  ===========  ========
 2d      plane-strain (x, z) section  25 x 50 quads       1e-10 (*)    150
 4mm     3D, 4 mm hexes               12 x 12 x 25        1e-8         150
-2mm     3D, the paper mesh           25 x 25 x 50        1e-8         200
-1mm     3D, 1 mm hexes               50 x 50 x 100       1e-8         300
+2mm     3D, the paper mesh           25 x 25 x 50        3e-8 (**)    200
+1mm     3D, 1 mm hexes               50 x 50 x 100       3e-8 (**)    300
 ======  ===========================  ==================  ===========  ========
 
 (*) a float64 factor: the solve is exact, 1e-10 is the backward-error check.
+(**) the multigrid CG's relative residual (the solver ``'auto'``, below).
 
 What each level models
 ----------------------
@@ -43,16 +44,19 @@ elements (4 mm: 8 mm). See :mod:`fem.fidelity.regrid`.
 
 Solver tolerance
 ----------------
-All levels use the direct solver (:mod:`fem.solve.direct`), robust to the
-1e6 modulus contrast of crisp designs. The tolerance is the relative residual
+The 2d and 4mm levels use the direct solver (:mod:`fem.solve.direct`), robust to
+the 1e6 modulus contrast of crisp designs. The tolerance is the relative residual
 the solve reaches: in 3D a float32 factor refined by CG in float64 to
 ``refine_tol = 1e-8`` (the solver's default, with which the peer values and
 gradient checks of the README were measured). Loosening it buys nothing: on the
 4 mm mesh (a CPPN start) the elastic solve took 2 refinement steps at both 1e-8
 and 1e-6, in the same time, and the factorisation dominates; so the coarse 3D
-level keeps it and stays ``gripper_4mm.toml``. The 1 mm level
-keeps it too: it is the reference the others are measured against. In 2D
-(2,652 dofs) a float64 factor costs milliseconds, so the solve is exact.
+level keeps it and stays ``gripper_4mm.toml``. In 2D (2,652 dofs) a float64
+factor costs milliseconds, so the solve is exact. The 2mm and 1mm levels say
+``'auto'``: the multigrid CG (:mod:`fem.solve.multigrid`) for every system of
+50,000 dofs or more, at its default relative residual of 3e-8, the direct
+factor below (at 2 mm the Darcy system's 29,400 dofs); a direct factor of the
+1 mm system would not fit in memory.
 
 Iteration caps
 --------------
@@ -153,8 +157,8 @@ LEVELS: dict[str, FidelityLevel] = {lv.name: lv for lv in (
     FidelityLevel("2d", 2, 2.0, 150, ("direct", {"precision": "double"}), 1e-10, "darcy",
                   "2D plane-strain (x, z) section at 2 mm, thickness = depth: an extruded design with sealed ends"),
     FidelityLevel("4mm", 3, 4.0, 150, "direct", 1e-8, "darcy", "3D at 4 mm (12 x 12 x 25 hexes on the gripper)"),
-    FidelityLevel("2mm", 3, 2.0, 200, "auto", 1e-7, "darcy", "3D at 2 mm, the paper mesh (25 x 25 x 50 hexes)"),
-    FidelityLevel("1mm", 3, 1.0, 300, "auto", 1e-7, "darcy", "3D at 1 mm (50 x 50 x 100 = 250,000 hexes)"),
+    FidelityLevel("2mm", 3, 2.0, 200, "auto", 3e-8, "darcy", "3D at 2 mm, the paper mesh (25 x 25 x 50 hexes)"),
+    FidelityLevel("1mm", 3, 1.0, 300, "auto", 3e-8, "darcy", "3D at 1 mm (50 x 50 x 100 = 250,000 hexes)"),
 )}
 
 

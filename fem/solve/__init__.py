@@ -17,15 +17,16 @@ Backends
 ``'mg'``
     Geometric multigrid-preconditioned CG on the scene's structured grid
     (:mod:`fem.solve.multigrid`): Galerkin coarse levels by linear interpolation,
-    Chebyshev-Jacobi smoothing, a factorised coarsest level. Options: ``tol``
-    (1e-7, relative residual), ``maxiter`` (300), ``coarse_max`` (20000 dofs on the
+    Chebyshev smoothing preconditioned by the matrix's node blocks, a factorised coarsest level. Options: ``tol``
+    (3e-8, relative residual), ``maxiter`` (300), ``coarse_max`` (20000 dofs on the
     coarsest level), ``levels`` (0: by ``coarse_max``), ``degree`` (2 smoothing
     steps), ``smoothing_ratio`` (10), ``reuse`` ('never' | 'always' | 'auto'),
     ``rebuild_factor`` (1.5), ``threads`` (0: ``OMP_NUM_THREADS`` or the cores), ``precision``
     ('single' | 'double': the V-cycle's arithmetic; CG is float64), ``engine`` ('auto' | 'scipy' | 'torch': where CG
     and the cycle run; 'auto' is torch from 50,000 dofs on), ``device`` ('auto' | 'cpu' | 'cuda', for the torch engine),
     ``cg`` ('flexible' | 'standard': the Polak-Ribiere or Fletcher-Reeves coefficient; flexible is robust to the
-    float32 cycle's slight asymmetry).
+    float32 cycle's slight asymmetry), ``jacobi`` ('block' | 'point': the smoother's preconditioner, the inverse of
+    each node's block of the matrix or of its diagonal).
 ``'auto'``
     ``'mg'`` for systems of at least :data:`AUTO_MG_DOFS` free dofs, ``'direct'`` below, each with its
     defaults (no options): measured on the paper mesh (101,634 elastic dofs), a run's grey phase took 2.0x
@@ -55,9 +56,9 @@ _DIRECT_DEFAULTS = {"backend": "auto", "tol": 1e-10, "precision": "auto", "refin
                     "polish": 3, "retry_single": 10}
 _AMG_DEFAULTS = {"tol": 1e-8, "maxiter": 500, "strength": ("symmetric", {"theta": 0.0}), "reuse": "auto",
                  "rebuild_factor": 1.5, "max_coarse": 1000}
-_MG_DEFAULTS = {"tol": 1e-7, "maxiter": 300, "coarse_max": 20_000, "levels": 0, "degree": 2, "smoothing_ratio": 10.0,
+_MG_DEFAULTS = {"tol": 3e-8, "maxiter": 300, "coarse_max": 20_000, "levels": 0, "degree": 2, "smoothing_ratio": 10.0,
                 "reuse": "never", "rebuild_factor": 1.5, "threads": 0, "precision": "single",
-                "engine": "auto", "device": "auto", "cg": "flexible"}
+                "engine": "auto", "device": "auto", "cg": "flexible", "jacobi": "block"}
 
 
 def make_solver(option: SolverOption, near_nullspace: np.ndarray | None = None,

@@ -15,9 +15,11 @@ of the design is made. Coarsening stops at the first level with at most
 SuperLU without MKL): the factor is of a grid :math:`8^{L-1}` times smaller
 than the fine one, so memory grows linearly with the fine grid.
 
-The preconditioner is one V-cycle: ``degree`` Chebyshev-Jacobi steps
-(:mod:`fem.solve.smoothers`) before and after each coarse correction; it is
-a fixed SPD operator, so plain CG applies. Several right-hand sides (the
+The preconditioner is one V-cycle: ``degree`` Chebyshev steps
+(:mod:`fem.solve.smoothers`), preconditioned by the inverse of the node
+blocks of each level's matrix (``jacobi = 'block'``, elasticity) or its
+diagonal, before and after each coarse correction; it is a fixed SPD
+operator, so CG applies. Several right-hand sides (the
 forward solve and an adjoint) run as independent CG iterations that share
 each preconditioner call and stop one by one.
 
@@ -59,7 +61,7 @@ from fem.solve import pardiso
 from fem.solve.base import LinearSolver
 from fem.solve.parallel import RowBlocks, thread_count
 from fem.solve.refine import block_pcg
-from fem.solve.smoothers import ChebyshevSmoother
+from fem.solve.smoothers import ChebyshevSmoother, NodeBlocks
 from fem.solve.transfer import GridDofs, grid_prolongation
 
 #: ``engine = 'auto'`` runs CG in torch from this many dofs on (the paper mesh: 101,634 elastic, 29,400 Darcy dofs).
@@ -146,6 +148,10 @@ class Hierarchy:
         Number of levels; 0 chooses it by ``coarse_max``.
     degree, smoothing_ratio : int, float
         Chebyshev smoother settings (:class:`fem.solve.smoothers.ChebyshevSmoother`).
+    jacobi : {'block', 'point'}
+        The smoother's preconditioner: the inverse of the matrix's node blocks (the dofs of one node,
+        :class:`fem.solve.smoothers.NodeBlocks`) or of its diagonal; systems of one dof per node use the diagonal
+        either way.
     threads : int
         Threads of the large matrix products (:mod:`fem.solve.parallel`; 0: automatic).
     precision : {'single', 'double'}
@@ -153,9 +159,14 @@ class Hierarchy:
     """
 
     def __init__(self, dofs: GridDofs, coarse_max: int = 20_000, levels: int = 0, degree: int = 2,
-                 smoothing_ratio: float = 10.0, threads: int = 0, precision: str = "single") -> None:
+                 smoothing_ratio: float = 10.0, threads: int = 0, precision: str = "single",
+                 jacobi: str = "block") -> None:
         if precision not in ("single", "double"):
             raise FemError(f"mg option precision must be 'single' or 'double', got {precision!r}")
+        if jacobi not in ("block", "point"):
+            raise FemError(f"mg option jacobi must be 'block' or 'point', got {jacobi!r}")
+        self.jacobi = jacobi
+        self._blocks: dict[int, NodeBlocks] = {}  # per depth: they depend on the grid only
         self.fine = dofs
         self.threads = thread_count(threads)
         self.dtype = np.float32 if precision == "single" else np.float64
@@ -171,6 +182,14 @@ class Hierarchy:
 
     def _smoother(self) -> ChebyshevSmoother:
         return ChebyshevSmoother(self.degree, self.smoothing_ratio)
+
+    def _node_blocks(self, depth: int, dofs: GridDofs) -> NodeBlocks | None:
+        """The node blocks of level ``depth`` for block Jacobi (None: point Jacobi)."""
+        if self.jacobi == "point" or dofs.components == 1:
+            return None
+        if depth not in self._blocks:
+            self._blocks[depth] = NodeBlocks(np.flatnonzero(dofs.free) // dofs.components)
+        return self._blocks[depth]
 
     def _coarser(self, level: _Level) -> bool:
         """Whether ``level`` gets a coarser level below it."""
@@ -207,8 +226,8 @@ class Hierarchy:
             if depth == len(self._smoothers):
                 self._smoothers.append(self._smoother())
             level = _Level(coarse_A, dofs, self._smoothers[depth], self.threads, self.dtype)
-        for lv in self.levels[:-1]:
-            lv.smoother.prepare(lv.A, lv.product)
+        for depth, lv in enumerate(self.levels[:-1]):
+            lv.smoother.prepare(lv.A, lv.product, self._node_blocks(depth, lv.dofs))
         self.coarse.factor(self.levels[-1].A)
         self._patterns = [(lv.A.indices, lv.A.indptr, lv.A.shape) for lv in self.levels]
 
@@ -231,7 +250,7 @@ class Hierarchy:
         self.levels[0].product = RowBlocks(_cast(A, self.dtype), self.threads)
         self._set_fine_product(self.levels[0])
         if len(self.levels) > 1:
-            self.levels[0].smoother.prepare(A, self.levels[0].product)
+            self.levels[0].smoother.prepare(A, self.levels[0].product, self._node_blocks(0, self.levels[0].dofs))
         else:
             self.coarse.factor(A)
 
@@ -302,6 +321,10 @@ class MultigridSolver(LinearSolver):
         Chebyshev smoothing steps before and after each coarse correction.
     smoothing_ratio : float
         ``lambda_hi / lambda_lo`` of the interval the smoother damps.
+    jacobi : {'block', 'point'}
+        The smoother's preconditioner for elasticity: the inverse of each node's block of the matrix (``'block'``)
+        or of its diagonal (``'point'``). Measured on the paper mesh (docs/method.md, 11.1): block Jacobi took 26
+        CG iterations where point Jacobi took 40 on a crisp late design, 12 against 14 on the uniform start.
     reuse : {'never', 'always', 'auto'}
         What a new matrix rebuilds (see the module docstring).
     rebuild_factor : float
@@ -327,10 +350,10 @@ class MultigridSolver(LinearSolver):
 
     name = "mg"
 
-    def __init__(self, dofs: GridDofs, tol: float = 1e-7, maxiter: int = 300, coarse_max: int = 20_000,
+    def __init__(self, dofs: GridDofs, tol: float = 3e-8, maxiter: int = 300, coarse_max: int = 20_000,
                  levels: int = 0, degree: int = 2, smoothing_ratio: float = 10.0, reuse: str = "never",
                  rebuild_factor: float = 1.5, threads: int = 0, precision: str = "single", engine: str = "auto",
-                 device: str = "auto", cg: str = "flexible") -> None:
+                 device: str = "auto", cg: str = "flexible", jacobi: str = "block") -> None:
         super().__init__(tol)
         if cg not in ("flexible", "standard"):
             raise FemError(f"mg option cg must be 'flexible' or 'standard', got {cg!r}")
@@ -361,7 +384,7 @@ class MultigridSolver(LinearSolver):
         # with the torch engine the SciPy side only builds the levels (and estimates the smoothers' intervals): in
         # float64, with no float32 copies of its matrices; the torch copies are in the cycle's precision
         scipy_precision = "double" if self._torch is not None else precision
-        self.hierarchy = Hierarchy(dofs, coarse_max, levels, degree, smoothing_ratio, threads, scipy_precision)
+        self.hierarchy = Hierarchy(dofs, coarse_max, levels, degree, smoothing_ratio, threads, scipy_precision, jacobi)
         self._baseline: int | None = None
         self._stale = True
         self.rebuilds = 0

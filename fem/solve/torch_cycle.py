@@ -98,7 +98,8 @@ class TorchCycle:
             _, P, R = self._transfers[id(lv.P)]  # the SciPy P is held too, so that its id stays its own
             self.levels.append({
                 "A": _csr(lv.A, self.dtype, self.device), "P": P, "R": R,
-                "dinv": torch.from_numpy(np.asarray(sm.dinv, dtype=np.float64)).to(self.dtype).to(self.device)[:, None],
+                "dinv": _csr(sm.dinv, self.dtype, self.device) if sp.issparse(sm.dinv) else
+                torch.from_numpy(np.asarray(sm.dinv, dtype=np.float64)).to(self.dtype).to(self.device)[:, None],
                 "hi": sm.hi, "lo": sm.lo, "degree": sm.degree,
             })
         self.fine = _csr(hierarchy.levels[0].A, torch.float64, self.device)

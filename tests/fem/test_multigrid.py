@@ -195,16 +195,16 @@ def test_gradients_through_the_mg_path_match_finite_differences() -> None:
 
 
 def test_the_default_tolerance_keeps_values_to_1e_6_and_gradients_to_1e_5() -> None:
-    """The default tol (1e-7) is what optimisation runs use: on a random 0/1 design (floating islands, an output
+    """The default tol (3e-8) is what optimisation runs use: on a random 0/1 design (floating islands, an output
     edge in void: harder than any optimised design) its values agree with the direct solve to 1e-6 and its
     gradients with the tight-tolerance ones (checked against finite differences above) to 1e-5 of their largest
-    entry. At tol 1e-6 this design's D was off by 2.7e-5."""
+    entry. With the block-Jacobi smoother, tol 1e-7 left this design's D off by 4.0e-6 (3e-8: 2.7e-7)."""
     data = small_gripper(3, 3, shape=[6, 4, 10])
     direct = Model(scene_from_dict(data), elastic_solver=DOUBLE, pressure_solver=DOUBLE)
     tight = Model(scene_from_dict(data), elastic_solver=MG, pressure_solver=MG)
     default = Model(scene_from_dict(data), elastic_solver=("mg", {"coarse_max": 60}),
                     pressure_solver=("mg", {"coarse_max": 60}))
-    assert default.elastic_solver.tol == 1e-7
+    assert default.elastic_solver.tol == 3e-8
     x = _thresholded(direct, 7)
     a, t, d = direct.evaluate(x), tight.evaluate(x), default.evaluate(x)
     assert d.converged, d.reason
