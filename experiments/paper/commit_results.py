@@ -2,15 +2,18 @@
 
 Usage::
 
-    python experiments/paper/commit_results.py RUN_SET_DIR RESULTS_SET_DIR
+    python experiments/paper/commit_results.py RUN_SET_DIR RESULTS_SET_DIR [--also-root CLONE ...]
 
 for example ``python experiments/paper/commit_results.py runs/paper-reading/2mm/lin
 experiments/paper/results/paper-reading/2mm/lin``. Copies the set's ``table.csv``, ``table.md``,
-``summary.json``, ``set.json`` and ``sheet.png``, the level's ``pareto.png`` and ``sets.md``, and for every
-finished design ``design_<dd>/result.json`` and ``design_<dd>/design.npz`` holding the design variables ``x``
-alone (float64, compressed), so that ``gripforge analyze SCENE --design .../design.npz`` reproduces the row.
-A design folder without ``result.json`` (unfinished) is left out and named. Machine paths in the copied JSON are
-written relative to the repository (``RUN_SET_DIR`` must lie inside it). Prints what it copied as JSON.
+``summary.json``, ``set.json`` and ``sheet.png`` (those the run has written: a set still running has none), the
+level's ``pareto.png`` and ``sets.md``, and for every finished design ``design_<dd>/result.json``,
+``baseline.json``, ``config.json`` and ``design.npz`` holding the design variables ``x`` alone (float64,
+compressed), so that ``gripforge analyze SCENE --design .../design.npz`` reproduces the row and
+:mod:`restore_results` can put the design back into a run folder. A design folder without ``result.json``
+(unfinished) is left out and named. Machine paths in the copied JSON are written relative to the repository, or
+to a clone of it named by ``--also-root`` (a long set runs from a clone, so that edits to the repository do not
+reach it). Prints what it copied as JSON.
 """
 
 from __future__ import annotations
@@ -32,21 +35,27 @@ SET_FILES = ("table.csv", "table.md", "summary.json", "set.json", "sheet.png")
 LEVEL_FILES = ("pareto.png", "sets.md")
 
 
-def relative_paths(value, root: Path):
-    """``value`` with every string that is an absolute path inside ``root`` made relative to it."""
+#: The small files of a finished design, copied beside its design variables.
+DESIGN_FILES = ("result.json", "baseline.json", "config.json")
+
+
+def relative_paths(value, roots: tuple[Path, ...]):
+    """``value`` with every string that is an absolute path inside one of ``roots`` made relative to it."""
     if isinstance(value, dict):
-        return {k: relative_paths(v, root) for k, v in value.items()}
+        return {k: relative_paths(v, roots) for k, v in value.items()}
     if isinstance(value, list):
-        return [relative_paths(v, root) for v in value]
-    if isinstance(value, str) and value.startswith("/") and Path(value).is_relative_to(root):
-        return str(Path(value).relative_to(root))
+        return [relative_paths(v, roots) for v in value]
+    if isinstance(value, str) and value.startswith("/"):
+        for root in roots:
+            if Path(value).is_relative_to(root):
+                return str(Path(value).relative_to(root))
     return value
 
 
-def copy_json(src: Path, dst: Path) -> None:
+def copy_json(src: Path, dst: Path, roots: tuple[Path, ...] = (ROOT,)) -> None:
     from fem.output.io import atomic_write_json
 
-    atomic_write_json(dst, relative_paths(json.loads(src.read_text()), ROOT))
+    atomic_write_json(dst, relative_paths(json.loads(src.read_text()), roots))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,15 +65,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("run_set", help="the set's run folder, e.g. runs/paper-reading/2mm/lin")
     parser.add_argument("results_set", help="where it is committed, e.g. experiments/paper/results/paper-reading/2mm/"
                         "lin")
+    parser.add_argument("--also-root", action="append", default=[], metavar="CLONE",
+                        help="another checkout of the repository the set ran from (repeatable): paths inside it are "
+                        "written relative to it too")
     args = parser.parse_args(argv)
     src, dst = Path(args.run_set).resolve(), Path(args.results_set).resolve()
-    if not (src / "table.csv").is_file():
-        parser.error(f"{args.run_set}: no table.csv; is it a baseline set folder (runs/<...>/<level>/<set>)?")
+    roots = (ROOT, *(Path(r).resolve() for r in args.also_root))
+    if not (src / "set.json").is_file():
+        parser.error(f"{args.run_set}: no set.json; is it a baseline set folder (runs/<...>/<level>/<set>)?")
     dst.mkdir(parents=True, exist_ok=True)
     copied, missing = [], []
     for name in SET_FILES:
         if (src / name).is_file():
-            (copy_json if name.endswith(".json") else shutil.copyfile)(src / name, dst / name)
+            if name.endswith(".json"):
+                copy_json(src / name, dst / name, roots)
+            else:
+                shutil.copyfile(src / name, dst / name)
             copied.append(name)
     for name in LEVEL_FILES:
         if (src.parent / name).is_file():
@@ -77,7 +93,9 @@ def main(argv: list[str] | None = None) -> int:
             continue
         out = dst / ddir.name
         out.mkdir(exist_ok=True)
-        copy_json(ddir / "result.json", out / "result.json")
+        for name in DESIGN_FILES:
+            if (ddir / name).is_file():
+                copy_json(ddir / name, out / name, roots)
         with np.load(ddir / "design.npz") as data:
             atomic_save_npz(out / "design.npz", x=np.asarray(data["x"], dtype=np.float64))
         designs.append(ddir.name)

@@ -261,6 +261,40 @@ def test_paper_commit_results(smoke) -> None:
     assert (results / "tiny" / "pareto.png").read_bytes().startswith(PNG)
 
 
+def paper_restore_results(tmp: Path) -> tuple:
+    """A tiny set's finished design committed, then restored into a fresh run folder."""
+    from loop.baseline.run import load_config, run_set
+
+    config = write_set_config(tmp / "set", name="lin", designs=2, max_iter=2)
+    cfg = load_config(config)
+    run_set(cfg, [0], workers=1, log=None)
+    committed = run("paper/commit_results.py", cfg.set_dir, tmp / "results" / "tiny" / "lin")
+    assert committed.returncode == 0, committed.stderr
+    proc = run("paper/restore_results.py", tmp / "results" / "tiny" / "lin", config, "--out", tmp / "fresh")
+    return proc, cfg, load_config(config, out=tmp / "fresh")
+
+
+def test_paper_restore_results(smoke) -> None:
+    import numpy as np
+
+    from loop.baseline.run import run_set
+
+    proc, cfg, fresh = smoke("paper/restore_results.py")
+    assert printed_json(proc)["restored"] == ["design_00"]
+    with np.load(fresh.design_dir(0) / "design.npz") as back, np.load(cfg.design_dir(0) / "design.npz") as run_:
+        assert set(back.files) == set(run_.files)
+        for key in ("x", "r", "material_map", "x_init", "materials"):
+            assert np.array_equal(back[key], run_[key]), key
+        np.testing.assert_allclose(back["pressure_MPa"], run_["pressure_MPa"], rtol=1e-8,
+                                   atol=1e-10 * np.abs(run_["pressure_MPa"]).max())
+    for name in ("result.json", "config.json", "genome.json"):
+        back, original = (json.loads((c.design_dir(0) / name).read_text()) for c in (fresh, cfg))
+        assert back == original, name
+    report = run_set(fresh, [0], workers=1, log=None)
+    assert report.skipped == [0] and report.ran == [] and [r["design"] for r in report.rows] == [0]
+    assert (fresh.set_dir / "table.csv").is_file() and (fresh.set_dir / "sheet.png").read_bytes().startswith(PNG)
+
+
 def surrogate_ceilings(tmp: Path) -> tuple:
     from surrogate.archive import read_designs
     from surrogate.synthetic import write_synthetic_archive, write_synthetic_logs
@@ -318,6 +352,7 @@ SCRIPTS: dict[str, Callable[[Path], tuple]] = {
     "paper/compare.py": paper_compare,
     "bench/warm_starts.py": bench_warm_starts,
     "paper/commit_results.py": paper_commit_results,
+    "paper/restore_results.py": paper_restore_results,
 }
 
 
