@@ -170,8 +170,34 @@ def run_design(cfg: SetConfig, d: int) -> DesignOutcome:
         return DesignOutcome(d, "error", time.perf_counter() - t0, message)
 
 
+#: ``prctl`` option: the signal a process receives when the process that started it ends (linux/prctl.h).
+PR_SET_PDEATHSIG = 1
+
+
+def _end_with_parent() -> None:
+    """On Linux, have the kernel send this worker SIGTERM when the process that started it ends.
+
+    A set stopped by killing its ``gripforge baseline`` process (SIGTERM, SIGKILL, a closed terminal) would
+    otherwise leave its workers optimising and writing into the set's folders, where a restarted set's workers then
+    write too. A worker ended so loses nothing: checkpoints and run files are written atomically, and the design
+    resumes from its last checkpoint.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import multiprocessing
+    import signal
+
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM))
+    parent = multiprocessing.parent_process()
+    if parent is not None and os.getppid() != parent.pid:  # the parent ended before the request was in place
+        os._exit(1)
+
+
 def _init_worker(threads: int) -> None:
-    """Pin a worker's BLAS / MKL / OpenMP pools to ``threads`` threads."""
+    """End with the parent process (:func:`_end_with_parent`); pin the BLAS / MKL / OpenMP pools to ``threads``."""
+    _end_with_parent()
     with contextlib.suppress(ImportError):
         from threadpoolctl import threadpool_limits
 

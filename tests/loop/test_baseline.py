@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 
 import fem.optim.optimize
@@ -216,3 +221,33 @@ def test_the_paper_configs_name_five_sets_at_two_levels(name, cost, n):
         assert scene.grid.shape == shape and scene.grid.lengths == (50.0, 50.0, 100.0)
         assert cfg.set_dir.parts[-3:] == ("paper", level, name)
     assert load_config(path).level == "2mm"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's prctl")
+def test_killing_the_set_process_ends_its_workers(tmp_path):
+    """A set killed by its own process (here SIGKILL: no handler of it runs) must not leave its workers running."""
+    config = write_set_config(tmp_path / "set", designs=2, max_iter=400)
+    script = ("from loop.baseline.run import load_config, run_set\n"
+              f"run_set(load_config({str(config)!r}), workers=2, log=None)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], cwd=Path(__file__).resolve().parents[2])
+    workers: list[psutil.Process] = []
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and len(workers) < 2:
+            time.sleep(0.5)
+            workers = [c for c in psutil.Process(parent.pid).children() if "spawn_main" in " ".join(c.cmdline())]
+        assert len(workers) == 2, "the set did not start two workers"
+        first = next(iter((tmp_path / "set" / "runs").rglob("checkpoint.npz")), None)
+        while first is None and time.monotonic() < deadline:  # the workers are optimising
+            time.sleep(0.5)
+            first = next(iter((tmp_path / "set" / "runs").rglob("checkpoint.npz")), None)
+        parent.kill()
+        parent.wait(timeout=30)
+        _, alive = psutil.wait_procs(workers, timeout=30)
+        assert not alive, f"workers still running after their set was killed: {[p.pid for p in alive]}"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        for worker in workers:  # orphaned if the test failed: no longer children of this process
+            with contextlib.suppress(psutil.NoSuchProcess):
+                worker.kill()
