@@ -29,10 +29,10 @@ Backends
     each node's block of the matrix or of its diagonal).
 ``'auto'``
     ``'mg'`` for systems of at least :data:`AUTO_MG_DOFS` free dofs, ``'direct'`` below, each with its
-    defaults (no options): measured on the paper mesh (101,634 elastic dofs), a run's grey phase took 2.0x
-    and its crisp phase 1.6x less time with ``'mg'`` than with ``'direct'``, to the same cost
-    (``experiments/bench/optimize.json``, the third of three runs; the others in docs/results.md); at 4 mm
-    (13,182 dofs) ``'mg'`` would be its coarsest level alone, a factor and CG.
+    defaults (no options): measured on the paper mesh (101,634 elastic dofs), a run's grey phase took 1.8x
+    and its crisp phase 1.7x less time with ``'mg'`` than with ``'direct'``, to the same cost
+    (``experiments/bench/optimize.json``, the fourth of four runs, 1.8-2.0x over both phases; the others in
+    docs/results.md); at 4 mm (13,182 dofs) ``'mg'`` would be its coarsest level alone, a factor and CG.
 """
 
 from __future__ import annotations
