@@ -22,8 +22,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
@@ -35,17 +33,14 @@ COPIED = ("result.json", "baseline.json", "config.json")
 
 def restore_design(cfg, model, committed: Path, d: int) -> None:
     """Rebuild the run folder of design ``d`` from its committed folder."""
-    from fem.output.io import atomic_save_npz, atomic_write_json, atomic_write_text
-    from fem.output.run_folder import threshold_volumes
+    from fem.output.io import atomic_write_json, atomic_write_text
+    from fem.output.run_folder import save_design_npz, threshold_volumes
     from loop.baseline.run import initial_variables
     from loop.cli import load_design_file
 
-    scene, g = model.scene, model.grid
-    x = load_design_file(committed / "design.npz", scene.n_materials)
-    x_init, _, genome = initial_variables(cfg, scene, d)
+    x = load_design_file(committed / "design.npz", model.scene.n_materials)
+    x_init, _, genome = initial_variables(cfg, model.scene, d)
     ev = model.evaluate(x, gradients=())
-    mat_map, _ = threshold_volumes(model, ev.r)
-    fields = lambda a: np.stack([g.to_field(v) for v in a])  # noqa: E731
     ddir = cfg.design_dir(d)
     ddir.mkdir(parents=True, exist_ok=True)
     if genome is not None:
@@ -53,11 +48,7 @@ def restore_design(cfg, model, committed: Path, d: int) -> None:
     for name in COPIED:
         if (committed / name).is_file():
             atomic_write_json(ddir / name, json.loads((committed / name).read_text()))
-    pressure = ev.p if ev.p.size else np.zeros(g.n_nodes)
-    atomic_save_npz(ddir / "design.npz", x=np.asarray(x, dtype=np.float64).reshape(fields(ev.r).shape),
-                    r=fields(ev.r), material_map=mat_map, x_init=fields(x_init),
-                    pressure_MPa=np.reshape(pressure, g.node_shape, order="F"),
-                    materials=np.array([m.material.name for m in scene.materials]))
+    save_design_npz(ddir / "design.npz", model, x, ev, x_init, threshold_volumes(model, ev.r)[0])
 
 
 def main(argv: list[str] | None = None) -> int:

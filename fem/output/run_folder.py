@@ -110,12 +110,22 @@ def threshold_volumes(model: Model, r: np.ndarray) -> tuple[np.ndarray, dict]:
     return mat_map, volumes
 
 
+def save_design_npz(path: Path, model: Model, x: np.ndarray, ev, x_init: np.ndarray, mat_map: np.ndarray) -> None:
+    """A run's ``design.npz``: the variables ``x``, the filtered densities ``r``, the material map, the start
+    ``x_init`` (all grid-shaped) and the pressure of the evaluation ``ev`` of ``x``."""
+    g = model.grid
+    fields = lambda a: np.stack([g.to_field(v) for v in a])  # noqa: E731  (flat or grid-shaped per material)
+    pressure = ev.p if ev.p.size else np.zeros(g.n_nodes)
+    atomic_save_npz(path, x=fields(x), r=fields(ev.r), material_map=mat_map, x_init=fields(x_init),
+                    pressure_MPa=np.reshape(pressure, g.node_shape, order="F"),
+                    materials=np.array([m.material.name for m in model.scene.materials]))
+
+
 def write_run(out_dir: str | Path, model: Model, design, settings, x_init: np.ndarray) -> Path:
     """Write the run folder of a finished :class:`fem.optim.optimize.Design`."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     g, scene, ev = model.grid, model.scene, design.evaluation
-    fields = lambda a: np.stack([g.to_field(v) for v in a])  # noqa: E731
     mat_map, volumes = threshold_volumes(model, ev.r)
     sealing = sealing_report(model, ev.r)
     closing = scene.output.closing_sign if scene.output is not None else 1.0
@@ -123,10 +133,8 @@ def write_run(out_dir: str | Path, model: Model, design, settings, x_init: np.nd
     atomic_write_json(out / "config.json", {
         **run_record(scene, settings, x_init), "cost": design.cost.parameters(),
     })
+    save_design_npz(out / "design.npz", model, design.x, ev, x_init, mat_map)
     pressure = ev.p if ev.p.size else np.zeros(g.n_nodes)
-    atomic_save_npz(out / "design.npz", x=fields(design.x), r=fields(ev.r), material_map=mat_map,
-                    x_init=fields(x_init), pressure_MPa=np.reshape(pressure, g.node_shape, order="F"),
-                    materials=np.array(names))
     hist = out / "history.csv"
     hist.unlink(missing_ok=True)
     if design.history:
